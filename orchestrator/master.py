@@ -374,6 +374,8 @@ class CoupledMaster:
         self._ms_reserve = float(o.ankle_reserve)
         if self._ms_reserve:
             ms_par["ankle_dorsiflexion_reserve"] = self._ms_reserve
+        if o.free_rotations:  # the knee carries its ab/adduction and rotation moments: release those MS rows
+            ms_par["balance_knee_secondary"] = False
         self.ms = FmuInstance(ms_fmu, "ms", start_time=t0, parameters=ms_par)
         try:
             knee_par = {}
@@ -537,7 +539,7 @@ class CoupledMaster:
                     res.status = "converged"
                     break
                 F_prev = F
-                m = self.accelerator.update(m, M_mus + U)
+                m = self._next_demand(m, M_mus + U)
             else:
                 res.reason = self._not_converged(res)
         finally:
@@ -554,6 +556,13 @@ class CoupledMaster:
             self.previous_knee_out = None
             self.previous_forces = None
         return res
+
+    def _next_demand(self, m: np.ndarray, m_tilde: np.ndarray) -> np.ndarray:
+        """Accelerated knee moment demand. With free rotations the MS unit's knee_add/knee_rot rows are released,
+        so only the flexion demand is iterated; the other two just record what the muscles produce."""
+        if not self.options.free_rotations:
+            return self.accelerator.update(m, m_tilde)
+        return np.concatenate([self.accelerator.update(m[:1], m_tilde[:1]), m_tilde[1:]])
 
     def _not_converged(self, res: InstantResult) -> str:
         o = self.options

@@ -10,7 +10,9 @@ Usage:  python scripts/build_gait_inputs.py [--shared PATH_TO_shared/data]
 2. models/gait/stair_ascent_stance.csv — an APPROXIMATION: the level-walking curves, normalised per kg
    (moments) and per body weight (GRF), passed through the sourced stair-ascent keypoints listed in
    STAIR_KEYPOINTS below (kneefmu.stance_inputs.reconstruct_curve), then scaled to 61.9 kg. Every column
-   without a keypoint is the level-walking template. The file's metadata says which is which.
+   without a keypoint is the level-walking template, except knee ab/adduction and rotation: the knee model's
+   loaded equilibrium under those loads (loaded_rotations; --passive-rotations keeps its unloaded passive path).
+   The file's metadata says which is which.
 3. models/gait/LICENSE-opensim-jam.txt (copied) and models/gait/NOTICE-gait.md.
 """
 
@@ -136,7 +138,42 @@ def passive_path(flexion: np.ndarray, step_deg: float = 5.0) -> tuple[np.ndarray
     return (np.polyval(np.polyfit(g, adds, 3), flexion), np.polyval(np.polyfit(g, rots, 3), flexion))
 
 
-def build_stair_ascent(level: StanceInputs, mass_kg: float = DEFAULT_MASS_KG) -> StanceInputs:
+def loaded_rotations(inputs: StanceInputs, pct_step: float = 5.0, log=print) -> tuple[np.ndarray, np.ndarray, list]:
+    """Knee ab/adduction and rotation (rad, on ``inputs.pct``) at which the shipped knee balances the loads of
+    ``inputs``: the coupled knee / MS iteration (FMUs built in a temporary folder) with free secondary rotations
+    (kneefmu run --free-rotations: the knee unit solves both rotations for zero unbalanced moments, the MS unit's
+    knee_add/knee_rot rows released) every ``pct_step`` % of stance, warm-started along the stance phase from the
+    rotations of ``inputs``; a cubic spline through the instants that converged. Returns (add, rot, the converged
+    pct). Raises RuntimeError when fewer than 80 % of the instants converge."""
+    import tempfile
+
+    from scipy.interpolate import CubicSpline
+
+    from kneefmu.stance_inputs import resample
+    from kneefmu_orchestrator.master import CoupledMaster, MasterOptions, ensure_fmus
+
+    pcts = np.arange(0.0, 100.0 + 1e-9, pct_step)
+    run = resample(inputs, pcts)
+    with tempfile.TemporaryDirectory(prefix="kneefmu_build_") as tmp:
+        fmus = ensure_fmus(tmp)
+        with CoupledMaster(fmus["MusculoskeletalOptimizer"], fmus["KneeModel"], run,
+                           MasterOptions(free_rotations=True)) as master:
+            results = master.run(range(len(pcts)))
+    ok = [r for r in results if r.converged]
+    for r in results:
+        if not r.converged:
+            log(f"  loaded rotations: {r.pct:g} % not converged ({r.reason[:120]}); interpolated")
+    if len(ok) < 0.8 * len(pcts) or not ok[0].pct == 0.0 or not ok[-1].pct == 100.0:
+        raise RuntimeError(f"loaded rotations: only {len(ok)}/{len(pcts)} instants converged "
+                           f"({[r.pct for r in results if not r.converged]} failed)")
+    p = np.array([r.pct for r in ok])
+    add = CubicSpline(p, [r.knee_outputs["q_knee_add_r_eq"] for r in ok])(inputs.pct)
+    rot = CubicSpline(p, [r.knee_outputs["q_knee_rot_r_eq"] for r in ok])(inputs.pct)
+    return add, rot, list(p)
+
+
+def build_stair_ascent(level: StanceInputs, mass_kg: float = DEFAULT_MASS_KG, *,
+                       loaded: bool = True) -> StanceInputs:
     tpl = normalise(replace(level, cop=None, knee_translations=None, free_moment=None, time=None))
     pct = tpl.pct
     angles = np.empty_like(tpl.angles)
@@ -174,8 +211,9 @@ def build_stair_ascent(level: StanceInputs, mass_kg: float = DEFAULT_MASS_KG) ->
         prov[q] = Provenance("template", "template (level walking overground_17, not time-warped: no sourced "
                              "stair-ascent value); angle curve")
     # No source gives stair-ascent knee ab/adduction or rotation, and the walking curves belong to another
-    # flexion range: the knee model's own passive path at the stair knee flexion is used instead (see
-    # kneefmu.knee_unit.passive_neutral_rotations), so that the prescribed knee is not forced out of balance.
+    # flexion range: the knee model's own passive path at the stair knee flexion is the start (see
+    # kneefmu.knee_unit.passive_neutral_rotations); with ``loaded`` the rotations at which the knee balances the
+    # reconstructed loads replace it (loaded_rotations), so that the prescribed knee is not forced out of balance.
     add, rot = passive_path(angles[:, ANGLES.index("knee_flex_r")])
     angles[:, ANGLES.index("knee_add_r")] = add
     angles[:, ANGLES.index("knee_rot_r")] = rot
@@ -186,6 +224,20 @@ def build_stair_ascent(level: StanceInputs, mass_kg: float = DEFAULT_MASS_KG) ->
     norm = StanceInputs(pct=pct, angles=angles, moments=moments, grf=grf, body_mass_kg=None, normalised=True,
                         pelvis=tpl.pelvis, provenance=prov, keypoints=tuple(used))
     out = scale_to_mass(norm, mass_kg)
+    if loaded:
+        add, rot, converged = loaded_rotations(out)
+        out.angles[:, ANGLES.index("knee_add_r")] = add
+        out.angles[:, ANGLES.index("knee_rot_r")] = rot
+        missing = [f"{q:g}" for q in np.arange(0.0, 100.1, 5.0) if q not in converged]
+        prov = dict(out.provenance)
+        for q in ("knee_add_r", "knee_rot_r"):
+            prov[q] = Provenance("model", "loaded equilibrium of the shipped knee model under the reconstructed "
+                                 "loads: the coupled knee/MS iteration with free secondary rotations (kneefmu run "
+                                 "--free-rotations, started from the model's passive path) every 5 % of stance, "
+                                 "cubic spline through the converged instants"
+                                 + (f" (interpolated at {', '.join(missing)} %)" if missing else "")
+                                 + "; no sourced stair-ascent value")
+        out = replace(out, provenance=prov)
     kps_si = tuple(replace(k, value=k.value * mass_kg) if k.column in MOMENTS else k for k in used)
     source = ("STAIR ASCENT, RECONSTRUCTED - NOT A MEASURED TRIAL. No open measured stair-ascent trial could be "
               "obtained. Curves = level-walking template (overground_17, models/gait/level_walking_stance.csv, "
@@ -232,11 +284,11 @@ The derived files are distributed under the same Apache-2.0 licence as the walki
 """
 
 
-def build(shared: Path) -> None:
+def build(shared: Path, loaded: bool = True) -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     level = build_level_walking(shared)
     save_stance_csv(level, OUT / "level_walking_stance.csv")
-    stair = build_stair_ascent(level)
+    stair = build_stair_ascent(level, loaded=loaded)
     save_stance_csv(stair, OUT / "stair_ascent_stance.csv")
     shutil.copyfile(shared / "gait" / "level_walking" / "LICENSE-opensim-jam.txt", OUT / "LICENSE-opensim-jam.txt")
     (OUT / "NOTICE-gait.md").write_text(NOTICE, encoding="utf-8")
@@ -253,8 +305,11 @@ def build(shared: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--shared", type=Path, default=ROOT.parent / "shared" / "data", help="path to shared/data")
+    ap.add_argument("--passive-rotations", action="store_true",
+                    help="stair ascent: keep the knee model's passive path as knee ab/adduction and rotation "
+                         "(skip the loaded-equilibrium run, about 2 minutes)")
     args = ap.parse_args()
-    build(args.shared)
+    build(args.shared, loaded=not args.passive_rotations)
     print(f"wrote {OUT}")
 
 

@@ -51,7 +51,7 @@ def main() -> None:
     for activity, pct, scale in CASES:
         c = case_inputs(ms, knee, activity, pct, scale)
         res = knee.solve(c["pose"], c["forces"], c["grf"], c["knee_moments"], initial=warm)
-        warm = res.solution.coordinates
+        warm = res.solution  # as the FMU (warm_start_from_latest)
         c["outputs"] = outputs(res.solution)
         cases.append(c)
         print(activity, pct, scale, "U =", np.round(res.solution.unbalanced_moments, 3))

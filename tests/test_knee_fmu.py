@@ -72,7 +72,7 @@ def test_fmu_matches_reference_and_library(fmu_path):
             assert drv.do_step(drv.time + 1.0)[0]
             out = _outputs(drv)
             lib = unit.solve(case["pose"], case["forces"], case["grf"], case["knee_moments"], initial=warm)
-            warm = lib.solution.coordinates
+            warm = lib.solution  # the FMU follows its latest KneeSolution (warm_start_from_latest)
             s = lib.solution
             # same numbers as the library along the same warm-started sequence
             np.testing.assert_allclose(out["U"], s.unbalanced_moments, atol=1e-9)

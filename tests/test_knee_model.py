@@ -333,9 +333,29 @@ def test_free_rotations_zero_the_frontal_and_transverse_unbalanced_moments():
     forces = {"vasmed_r": 300.0, "vaslat_r": 300.0, "semimem_r": 150.0, "bflh_r": 150.0}
     grf, moments = np.array([0.0, 600.0, 0.0]), np.array([-10.0, 5.0, 0.0])
     prescribed = unit.solve(pose, forces, grf, moments).solution
-    free = unit.solve_free_rotations(pose, forces, grf, moments, initial=prescribed)
+    free = unit.solve_free_rotations(pose, forces, grf, moments, initial=prescribed, tolerance=0.1)
     assert np.all(np.abs(free.solution.unbalanced_moments[1:]) < 0.1)
     assert free.rotations is not None
     # the prescribed varus was not the equilibrium: that knee needed a frontal moment, the free one does not
     assert abs(prescribed.unbalanced_moments[1]) > 1.0
     assert abs(free.rotations[0] - np.radians(2.0)) > np.radians(0.1)
+
+
+def test_trust_region_step_limits_the_step_as_a_whole_and_descends():
+    from kneefmu.knee_unit import trust_region_step
+    # nearly singular, as the loaded knee's (U_add, U_rot) against (add, rot) in N·m/deg
+    J = np.degrees(np.array([[13.1, 2.9], [3.0, 0.7]]))
+    u = np.array([-1.7, -0.85])
+    gn = -np.linalg.solve(J, u)
+    assert np.allclose(trust_region_step(J, u, 10.0), gn)  # inside the radius: the Gauss-Newton step
+    r = np.radians(2.0)
+    assert np.linalg.norm(gn) > r
+    dx = trust_region_step(J, u, r)
+    assert np.linalg.norm(dx) == pytest.approx(r, rel=1e-6)
+    model = lambda d: np.linalg.norm(u + J @ d)  # noqa: E731
+    assert model(dx) < np.linalg.norm(u)
+    # the best step of that length: no other direction on the circle does better
+    for a in np.linspace(0, 2 * np.pi, 361):
+        assert model(dx) <= model(r * np.array([np.cos(a), np.sin(a)])) + 1e-9
+    # clipping each component to the radius (the old rule) is a worse step
+    assert model(dx) < model(np.clip(gn, -r, r))

@@ -219,3 +219,20 @@ def test_real_knee_one_instant_converges(fmus, walking):
     assert r.converged, r.reason
     assert r.residual_moment <= 0.8
     assert abs(r.tibia_equilibrium_error) < 1.0
+
+
+def test_free_rotations_instant_with_the_real_knee(fmus):
+    """--free-rotations: the knee unit solves ab/adduction and rotation (|U_add|, |U_rot| < 0.25 N·m), the MS unit's
+    knee_add/knee_rot rows are released, and the instant converges on the flexion moment alone; the solved
+    rotations are reported."""
+    stair = load_stance_csv(gait_input_path("stair_ascent"))
+    inp = resample(stair, [65.0, 70.0])
+    with CoupledMaster(fmus["ms"], fmus["knee"], inp, MasterOptions(free_rotations=True)) as m:
+        r = m.run_instant(0)
+    assert r.converged, r.reason
+    U = np.array([r.knee_outputs[f"U_{d}"] for d in ("knee_flex_r", "knee_add_r", "knee_rot_r")])
+    assert abs(U[0]) <= 0.8 and np.all(np.abs(U[1:]) < 0.25)
+    rot = (r.knee_outputs["q_knee_add_r_eq"], r.knee_outputs["q_knee_rot_r_eq"])
+    assert np.all(np.abs(np.degrees(rot)) < 15.0)
+    # the MS unit balanced the flexion demand, not the ab/adduction one: its knee_add moment is what the muscles make
+    assert abs(r.ms_outputs["M_mus_knee_flex_r"] - (r.knee_outputs["M_mus_knee_flex_r"] + U[0])) < 1.0 + 0.8

@@ -130,3 +130,27 @@ def test_ankle_reserve_is_explicit_and_makes_dorsiflexion_feasible(fmu_path, ref
         assert abs(M + reserve - 5.0) <= 0.1 + 1e-6
     finally:
         drv.close()
+
+
+def test_released_knee_secondary_rows_ignore_those_demands(fmu_path, reference):
+    """balance_knee_secondary = false (free knee rotations): knee_add/knee_rot demands no muscle set can meet are
+    not imposed; the other five equations still are, and the muscles' own knee_add moment is reported."""
+    case = dict(reference["cases"][0])
+    case["moments"] = list(case["moments"][:4]) + [400.0, -300.0] + [case["moments"][6]]
+    strict = FmuInstance(fmu_path, "ms_strict")
+    free = FmuInstance(fmu_path, "ms_free", parameters={"balance_knee_secondary": False})
+    try:
+        strict.set(_inputs(case))
+        ok, _ = strict.do_step(strict.time + 1.0)
+        assert not ok and "knee_add_r" in strict.get_string("last_error")
+        free.set(_inputs(case))
+        assert free.do_step(free.time + 1.0)[0]
+        M = free.get_real([f"M_mus_{d}" for d in DOFS])
+        for j, d in enumerate(DOFS):
+            if d in ("knee_add_r", "knee_rot_r"):
+                assert abs(M[j] - case["moments"][j]) > 100.0
+            else:
+                assert abs(M[j] - case["moments"][j]) <= 0.1 + 1e-6, d
+    finally:
+        strict.close()
+        free.close()

@@ -16,6 +16,7 @@ from kneefmu.stance_inputs import (ANGLES, GRF, MOMENTS, Keypoint, StanceInputs,
                                    scale_to_mass)
 
 GAIT = Path(__file__).resolve().parents[1] / "models" / "gait"
+ROOT = Path(__file__).resolve().parents[1]
 OS = GAIT / "opensim"
 HS, TO = 1.2630, 1.9415
 
@@ -186,11 +187,13 @@ def test_stair_sign_and_provenance(stair, level):
     assert stair.display("knee_flex_r")[:25].min() > 45.0   # early stance knee flexion much larger than walking
     for q in stair.quantities():
         p = stair.provenance[q]
-        assert p.kind in ("sourced keypoint", "template")
-        if p.kind == "template" and q in ("knee_add_r", "knee_rot_r"):
-            # the knee model's passive path at the stair flexion (not the walking curve of another flexion range)
-            assert "passive path" in p.detail
-            assert np.all(np.abs(stair.display(q)) < 15.0)
+        assert p.kind in ("sourced keypoint", "template", "model")
+        assert (p.kind == "model") == (q in ("knee_add_r", "knee_rot_r")), q
+        if p.kind == "model":
+            # the knee model's loaded equilibrium at the stair flexion and loads (not the walking curve of another
+            # flexion range), within physiological ranges
+            assert "loaded equilibrium" in p.detail
+            assert np.all(np.abs(stair.display(q)) < (6.0 if q == "knee_add_r" else 15.0))
         elif p.kind == "template":
             assert "template (level walking" in p.detail
             ref = level.column(q) * (61.9 / 62.2 if q in MOMENTS + GRF else 1.0)
@@ -200,7 +203,7 @@ def test_stair_sign_and_provenance(stair, level):
 def test_stair_is_smooth(stair, level):
     for q in stair.quantities():
         s = stair.display(q)
-        if q in ("knee_add_r", "knee_rot_r"):  # the knee model's passive path, not a correction of the template
+        if q in ("knee_add_r", "knee_rot_r"):  # the knee model's loaded equilibrium, not a correction of the template
             assert np.abs(np.diff(s, 2)).max() < 0.1 * np.ptp(s), q  # follows the smooth flexion curve
             continue
         t = level.display(q) * (61.9 / 62.2 if q in MOMENTS + GRF else 1.0)
@@ -251,3 +254,19 @@ def test_reconstruct_rejects_crossed_timings():
     with pytest.raises(InputError, match="order"):
         reconstruct_curve(pct, tpl, [Keypoint("x", "max", 1.0, 80.0), Keypoint("x", "min", -1.0, 20.0)],
                           mode="scale")
+
+
+@pytest.mark.slow
+def test_shipped_stair_rotations_are_the_loaded_equilibrium(stair):
+    """Rebuild step of scripts/build_gait_inputs.py: the free-rotation coupled run from the shipped stair
+    rotations lands on them again (they are the knee model's loaded equilibrium, within the spline's reach)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("build_gait_inputs", ROOT / "scripts" / "build_gait_inputs.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    add, rot, converged = mod.loaded_rotations(stair, pct_step=10.0)
+    assert len(converged) >= 9
+    at = np.isin(stair.pct, converged)
+    np.testing.assert_allclose(np.degrees(add[at]), stair.display("knee_add_r")[at], atol=1.0)
+    np.testing.assert_allclose(np.degrees(rot[at]), stair.display("knee_rot_r")[at], atol=3.0)

@@ -354,3 +354,34 @@ def test_defaults_and_generic_sizes():
     assert isinstance(res, OptimizationResult) and res.success
     assert res.moment_residual.shape == (2,)
     assert abs(res.moment_residual[1]) <= 0.2 + 1e-9
+
+
+def test_released_row_equals_the_problem_without_that_row():
+    """tolerance = inf on a row releases it: the optimum is the one of the problem with the row deleted, and a
+    demand on that row that no force set could reach does not make the problem infeasible."""
+    names, pcsa, crosses = load_muscles()
+    rng = np.random.default_rng(7)
+    R, M, Fp = realistic_problem(rng, pcsa, crosses)
+    released = 4  # knee_add_r
+    eps = np.full(7, 0.1)
+    eps[released] = np.inf
+    so = StaticOptimizer(pcsa, muscle_names=names, tolerance=eps)
+    M_bad = M.copy()
+    M_bad[released] = 1e4  # far outside the reachable range
+    res = so.solve(R, M_bad, Fp)
+    assert res.status == "optimal", res.solver_message
+    keep = [j for j in range(7) if j != released]
+    reduced = StaticOptimizer(pcsa, muscle_names=names, tolerance=0.1,
+                              dof_names=[DEFAULT_DOF_NAMES[j] for j in keep])
+    ref = reduced.solve(R[keep], M[keep], Fp)
+    assert ref.status == "optimal"
+    np.testing.assert_allclose(res.forces, ref.forces, atol=1e-3)
+    assert res.max_violation == 0.0
+    # enforced, the same demand is infeasible and says which row
+    strict = StaticOptimizer(pcsa, muscle_names=names, tolerance=0.1)
+    bad = strict.solve(R, M_bad, Fp)
+    assert bad.status == "infeasible" and bad.infeasible_dofs[0][0] == DEFAULT_DOF_NAMES[released]
+    with pytest.raises(InputError, match="releases every"):
+        StaticOptimizer(pcsa, tolerance=np.inf)
+    with pytest.raises(InputError, match="tolerance"):
+        StaticOptimizer(pcsa, tolerance=np.full(7, np.nan))

@@ -148,7 +148,8 @@ class KneeModel(KneefmuSlave):
         self.unit: KneeUnit | None = None
         self.warm: dict | None = None  # converged unknowns of the last step: part of the FMU state
         self.register_internal_state("warm")
-        self._latest: dict | None = None  # latest converged unknowns of this instance: a solver hint, not state
+        self._latest = None  # latest converged KneeSolution of this instance (unknowns, pose, loads): a solver hint
+        # for the Newton start and its continuation, not FMU state
         self._latest_rot: tuple[float, float] | None = None
 
     def _add_element(self, attr: str, i: int, name: str, unit: str, description: str) -> None:
@@ -192,7 +193,7 @@ class KneeModel(KneefmuSlave):
         self.iterations = int(s.iterations)
         self.solve_time = float(s.solve_time)
         self.warm = dict(s.coordinates)
-        self._latest = dict(s.coordinates)
+        self._latest = s
         self._latest_rot = tuple(self.rot_eq)
         if self.pressure_output_dir:
             os.makedirs(self.pressure_output_dir, exist_ok=True)

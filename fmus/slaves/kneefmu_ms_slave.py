@@ -7,6 +7,7 @@ deformed insertions from the knee unit), warm-started from the solution held in 
   ``q_<coordinate>`` (rad / m: hip 3, knee 6, patella 6, ankle 1), ``ins_<muscle>_<point>_<x|y|z>`` (m, femur_r
   frame; used when ``use_deformed_insertions`` is true);
 * parameters ``sigma_max`` (Pa), ``moment_tolerance`` (N.m), ``body_mass`` (kg), ``use_deformed_insertions``,
+  ``balance_knee_secondary`` (false: the knee_add_r / knee_rot_r equations are released),
   ``ankle_dorsiflexion_reserve`` (N.m capacity of an explicit ankle dorsiflexion reserve actuator; 0 = none, the
   34-muscle set has no dorsiflexor — see kneefmu.ms_unit);
 * outputs ``F_<muscle>`` (N), ``a_<muscle>`` (F/(sigma_max PCSA)), ``Fbw_<muscle>`` (F in body weights),
@@ -83,6 +84,9 @@ class MusculoskeletalOptimizer(KneefmuSlave):
                       max=500.0, description="Body mass (for the outputs in body weights)")
         self.add_real("ankle_dorsiflexion_reserve", causality="parameter", unit="N.m", start=0.0, min=0.0,
                       max=1000.0, description="Capacity of an explicit ankle dorsiflexion reserve actuator (0 = none)")
+        self.add_boolean("balance_knee_secondary", causality="parameter", start=True,
+                         description="Impose the knee_add_r and knee_rot_r moment equations (false: released, for a "
+                                     "knee unit that solves those rotations at zero unbalanced moment)")
         self.add_boolean("use_deformed_insertions", causality="parameter", variability="tunable", start=False,
                          description="Take the tibia/patella/foot path points of knee-crossing muscles from the "
                                      "ins_* inputs instead of from the knee pose")
@@ -116,15 +120,19 @@ class MusculoskeletalOptimizer(KneefmuSlave):
     def _make_unit(self) -> MusculoskeletalUnit:
         model = self.model if self.model.sigma_max == self.sigma_max else MusculoskeletalModel(sigma_max=self.sigma_max)
         reserves = {"ankle_flex_r": self.ankle_dorsiflexion_reserve} if self.ankle_dorsiflexion_reserve > 0 else None
-        self._unit_key = (self.moment_tolerance, self.ankle_dorsiflexion_reserve)
+        self._unit_key = self._settings()
+        released = () if self.balance_knee_secondary else ("knee_add_r", "knee_rot_r")
         return MusculoskeletalUnit(model, sigma_max=self.sigma_max, tolerance=self.moment_tolerance,
-                                   reserves=reserves)
+                                   reserves=reserves, released_dofs=released)
+
+    def _settings(self):
+        return (self.moment_tolerance, self.ankle_dorsiflexion_reserve, bool(self.balance_knee_secondary))
 
     def initialize(self) -> None:
         self.unit = self._make_unit()
 
     def step(self, t: float, dt: float) -> bool:
-        if self._unit_key != (self.moment_tolerance, self.ankle_dorsiflexion_reserve):  # tunable parameters changed
+        if self._unit_key != self._settings():  # tunable parameters changed
             self.unit = self._make_unit()
             self.warm = None
         unit = self.unit

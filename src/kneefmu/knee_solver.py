@@ -12,7 +12,8 @@ Newton solve stalls within NEAR_FACTOR x its loose tolerances is accepted as the
 
 Starts (:func:`solve_knee`):
 
-* warm (``initial`` given): one Newton solve at full load. If it fails and ``initial`` is a KneeSolution (which
+* warm (``initial`` given): one Newton solve at full load (at most WARM_DIRECT_MAX_ITER steps when ``initial`` is
+  a KneeSolution: a start 5 % of stance away that needs more is cheaper to follow by continuation). If it fails and ``initial`` is a KneeSolution (which
   records the pose and loads it was solved for): continuation from that solution, prescribed angles and loads blended
   together, adaptive steps (:func:`_homotopy`); if that fails too, or ``initial`` is a bare state: a cold solve.
 * cold: load stepping DEFAULT_LOAD_STEPS from the model defaults (a failed step is halved), then the careful
@@ -59,6 +60,7 @@ INTERMEDIATE_MAX_ITER = 40  # Newton steps allowed on an intermediate load step
 MAX_REJECT_STREAK = 6  # consecutive rejected LM trials before giving up
 STALL_WINDOW = 6  # accepted steps ...
 HOMOTOPY_MAX_ITER = 10  # Newton steps per continuation step from a warm start
+WARM_DIRECT_MAX_ITER = 8  # Newton steps of a direct warm solve before the continuation from that solution
 HOMOTOPY_MIN_STEP = 1.0 / 4.0  # smallest continuation step before falling back to a cold solve
 NEAR_FACTOR = 10.0  # an intermediate load step that stalls within this x its (loose) tolerances is accepted
 STALL_RATIO = 0.5  # ... over which the merit must at least halve, else the Newton solve gives up early
@@ -392,12 +394,15 @@ def solve_knee(model: KneeModel, prescribed: dict[str, float], loads: KneeLoads,
         if prev is not None:
             initial = prev.coordinates  # joint coordinates: menisci and patella follow the tibia's new rotation
         s0 = initial.copy() if isinstance(initial, KneeState) else model.state_from_coordinates(initial)
+        can_follow = prev is not None and prev.prescribed is not None and prev.loads is not None
         try:
-            s, a, n = newton(model, s0, loads, 1.0, tol_force, tol_moment, max_iter)
+            # with a solution to follow, a direct solve that needs many iterations is costlier than the continuation
+            s, a, n = newton(model, s0, loads, 1.0, tol_force, tol_moment,
+                             min(max_iter, WARM_DIRECT_MAX_ITER) if can_follow else max_iter)
             iters += n
         except ConvergenceError:
             try:
-                if prev is not None and prev.prescribed is not None and prev.loads is not None:
+                if can_follow:
                     s, a, n = _homotopy(model, prev.coordinates, prev.prescribed, prev.loads, pose, loads,
                                         tol_force, tol_moment, min(max_iter, HOMOTOPY_MAX_ITER))
                 else:

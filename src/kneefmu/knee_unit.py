@@ -26,6 +26,12 @@ from .knee_model import KneeLoads, KneeModel
 from .knee_solver import KneeSolution, solve_knee
 
 CONTACT_LAWS = ("osim", "linear", "nonlinear")
+FREE_ROT_TOLERANCE = 0.25  # N·m, free rotations: max |U_add|, |U_rot| (a third of the coupled loop's 0.8 N·m)
+FREE_ROT_JACOBIAN_REUSE = np.radians(0.5)  # rad: the last Jacobian is reused while no other angle moved more
+FREE_ROT_FD_STEP = np.radians(0.25)  # rad, finite-difference step of the free-rotation Jacobian
+FREE_ROT_RADIUS = np.radians(2.0)  # rad, first trust radius of the free-rotation Newton steps
+FREE_ROT_MAX_RADIUS = np.radians(8.0)
+FREE_ROT_MIN_RADIUS = np.radians(0.01)
 FIDELITIES = ("ef",)
 POSE_INPUTS = ("hip_flex_r", "hip_add_r", "hip_rot_r", "knee_flex_r", "knee_add_r", "knee_rot_r", "ankle_flex_r")
 
@@ -56,51 +62,78 @@ class KneeUnit:
         self.muscles = list(self.model.muscle_paths)  # osim names of the knee-crossing muscles
 
     def solve_free_rotations(self, pose: dict[str, float], muscle_forces: dict[str, float], grf, knee_moments,
-                             initial: KneeSolution | dict | None = None, *, tolerance: float = 0.1,
-                             max_iterations: int = 10) -> KneeUnitResult:
+                             initial: KneeSolution | dict | None = None, *,
+                             tolerance: float = FREE_ROT_TOLERANCE, max_iterations: int = 30) -> KneeUnitResult:
         """Like :meth:`solve`, but knee ab/adduction and rotation are unknowns too (flexion stays prescribed): they
-        are found, starting from the values in ``pose``, so that the unbalanced knee_add and knee_rot moments vanish
-        (within ``tolerance`` N·m) — Newton on a finite-difference Jacobian (kept between calls) with Broyden updates.
-        The knee then carries its frontal and transverse loads itself; only the flexion moment is left to the
-        muscles. Raises ConvergenceError when the rotations are not found."""
+        are found, starting from the values in ``pose``, so that the unbalanced knee_add and knee_rot moments u
+        vanish (max |u| < ``tolerance`` N·m). The knee then carries its frontal and transverse loads itself; only
+        the flexion moment is left to the muscles.
+
+        Method: trust-region Newton on the two rotations (:func:`trust_region_step`), Jacobian by finite differences
+        (kept between calls at the same pose, Broyden-updated after accepted steps, recomputed when a step fails), merit |u|^2; a
+        step is accepted only when it lowers the merit. The two moments are strongly coupled under load (the
+        Jacobian is nearly singular: a combined ab/adduction + rotation barely changes them), so the step is
+        limited as a whole, never per component. ``max_iterations`` counts knee solves. Raises ConvergenceError when
+        the rotations are not found."""
         from .errors import ConvergenceError
 
         x = np.array([pose.get("knee_add_r", 0.0), pose.get("knee_rot_r", 0.0)], dtype=float)
+        solves = 0
 
         def at(x, warm):
+            nonlocal solves
+            solves += 1
             r = self.solve(dict(pose, knee_add_r=float(x[0]), knee_rot_r=float(x[1])), muscle_forces, grf,
                            knee_moments, initial=warm)
             return r.solution.unbalanced_moments[1:].copy(), r
 
+        def fd_jacobian(x, u, res):
+            return np.column_stack([(at(x + FREE_ROT_FD_STEP * e, res.solution)[0] - u) / FREE_ROT_FD_STEP
+                                    for e in np.eye(2)])
+
         u, res = at(x, initial)
-        start = (x.copy(), u.copy(), res)
-        h = np.radians(0.25)
-        J = getattr(self, "_free_jacobian", None)
-        for attempt in range(2):  # a second attempt restarts from the start with a fresh finite-difference Jacobian
-            if attempt:
-                x, u, res = start[0].copy(), start[1].copy(), start[2]
-            if J is None or attempt:
-                J = np.column_stack([(at(x + h * e, res.solution)[0] - u) / h for e in np.eye(2)])
-            for _ in range(max_iterations):
-                if np.max(np.abs(u)) < tolerance:
-                    self._free_jacobian = J
-                    res.rotations = (float(x[0]), float(x[1]))
-                    return res
-                dx = np.clip(-np.linalg.lstsq(J, u, rcond=1e-8)[0], -np.radians(2.0), np.radians(2.0))
+        J, J_pose = getattr(self, "_free_jacobian", (None, None))
+        if J_pose is None or any(abs(pose.get(k, 0.0) - J_pose.get(k, 0.0)) > FREE_ROT_JACOBIAN_REUSE
+                                 for k in (set(pose) | set(J_pose)) - {"knee_add_r", "knee_rot_r"}):
+            J = None  # the Jacobian of another pose: the moments' coupling changes quickly with flexion and load
+        fresh = False
+        if J is None and np.max(np.abs(u)) >= tolerance:
+            J, fresh = fd_jacobian(x, u, res), True
+        radius = FREE_ROT_RADIUS
+        trial_error = ""
+        while np.max(np.abs(u)) >= tolerance:
+            if solves >= max_iterations or radius < FREE_ROT_MIN_RADIUS:
+                self._free_jacobian = (None, None)
+                why = "knee solve budget used" if solves >= max_iterations else "trust region collapsed"
+                raise ConvergenceError(f"knee ab/adduction and rotation at zero unbalanced moment not found ({why}: "
+                                       f"{solves} knee solves; U_add {u[0]:+.3f}, U_rot {u[1]:+.3f} N·m at add "
+                                       f"{np.degrees(x[0]):+.2f}, rot {np.degrees(x[1]):+.2f} deg"
+                                       + (f"; last failed trial: {trial_error}" if trial_error else "") + ")",
+                                       residual=float(np.max(np.abs(u))),
+                                       details={"knee_add_r": float(x[0]), "knee_rot_r": float(x[1]),
+                                                "U_knee_add_r": float(u[0]), "U_knee_rot_r": float(u[1]),
+                                                "knee_solves": solves})
+            dx = trust_region_step(J, u, radius)
+            try:
                 u2, res2 = at(x + dx, res.solution)
-                if np.max(np.abs(u2)) > 2.0 * np.max(np.abs(u)):  # overshoot: halve the step once
-                    dx = 0.5 * dx
-                    u2, res2 = at(x + dx, res.solution)
-                J = J + np.outer((u2 - u) - J @ dx, dx) / (dx @ dx)
-                x, u, res = x + dx, u2, res2
-        if np.max(np.abs(u)) < tolerance:
-            self._free_jacobian = J
-            res.rotations = (float(x[0]), float(x[1]))
-            return res
-        self._free_jacobian = None
-        raise ConvergenceError("knee ab/adduction and rotation at zero unbalanced moment not found",
-                               residual=float(np.max(np.abs(u))),
-                               details={"knee_add_r": float(x[0]), "knee_rot_r": float(x[1])})
+            except ConvergenceError as exc:
+                u2, res2, trial_error = None, None, str(exc)[:160]
+            predicted = u @ u - (u + J @ dx) @ (u + J @ dx)
+            actual = -np.inf if u2 is None else u @ u - u2 @ u2
+            if u2 is not None and actual > 0:
+                J = J + np.outer((u2 - u) - J @ dx, dx) / (dx @ dx)  # Broyden update
+                x, u, res, fresh = x + dx, u2, res2, False
+                if actual > 0.75 * predicted and np.linalg.norm(dx) > 0.99 * radius:
+                    radius = min(2.0 * radius, FREE_ROT_MAX_RADIUS)
+                elif actual < 0.25 * predicted:
+                    radius *= 0.5
+            else:
+                radius = min(radius, np.linalg.norm(dx)) * 0.5
+                if not fresh:  # a stale (Broyden / earlier call) model: rebuild it here before shrinking further
+                    J, fresh = fd_jacobian(x, u, res), True
+        self._free_jacobian = (J, {k: v for k, v in pose.items() if k not in ("knee_add_r", "knee_rot_r")})
+        res.rotations = (float(x[0]), float(x[1]))
+        return res
 
     def solve(self, pose: dict[str, float], muscle_forces: dict[str, float], grf, knee_moments,
               initial: KneeSolution | dict | None = None) -> KneeUnitResult:
@@ -126,9 +159,34 @@ class KneeUnit:
         return KneeUnitResult(sol, app)
 
 
+def trust_region_step(J: np.ndarray, u: np.ndarray, radius: float) -> np.ndarray:
+    """Step dx minimising |u + J dx| with |dx| <= radius (Levenberg–Marquardt form
+    dx = -(J^T J + lam I)^-1 J^T u, lam >= 0 found by bisection on |dx| = radius when the Gauss–Newton step is
+    longer than the radius)."""
+    JtJ, g = J.T @ J, J.T @ u
+    n = len(u)
+
+    def step(lam):
+        return -np.linalg.lstsq(JtJ + lam * np.eye(n), g, rcond=None)[0]
+
+    dx = step(0.0)
+    if np.linalg.norm(dx) <= radius:
+        return dx
+    lo, hi = 0.0, max(np.linalg.norm(g) / radius, 1e-12)
+    while np.linalg.norm(step(hi)) > radius:
+        hi *= 4.0
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if np.linalg.norm(step(mid)) > radius:
+            lo = mid
+        else:
+            hi = mid
+    return step(hi)
+
+
 def passive_neutral_rotations(unit: KneeUnit, flexion: float, *, base_pose: dict[str, float] | None = None,
                               start: tuple[float, float] = (0.0, 0.0), initial=None, tolerance: float = 0.2,
-                              max_iterations: int = 12) -> tuple[float, float, KneeSolution]:
+                              max_iterations: int = 24) -> tuple[float, float, KneeSolution]:
     """Knee ab/adduction and rotation (rad) at which the unloaded knee is balanced at ``flexion`` (rad): the roots of
     the unbalanced knee_add/knee_rot moments with no muscle force, GRF or weight
     (:meth:`KneeUnit.solve_free_rotations` without loads, from ``start``). Returns (add, rot, solution).

@@ -59,9 +59,12 @@ class MSUnitResult:
 
 class MusculoskeletalUnit:
     def __init__(self, model: MusculoskeletalModel | None = None, *, sigma_max: float = DEFAULT_SIGMA_MAX,
-                 tolerance: float = DEFAULT_MOMENT_TOLERANCE, reserves: dict[str, float] | None = None):
+                 tolerance: float = DEFAULT_MOMENT_TOLERANCE, reserves: dict[str, float] | None = None,
+                 released_dofs: tuple[str, ...] = ()):
         """``reserves``: DOF name -> signed capacity in N·m (e.g. {"ankle_flex_r": +50.0}: up to 50 N·m of
-        dorsiflexion); the sign gives the only direction the reserve may act in."""
+        dorsiflexion); the sign gives the only direction the reserve may act in. ``released_dofs``: DOFs whose
+        moment equation is not imposed (the knee's ab/adduction and rotation when the knee unit solves those
+        rotations at zero unbalanced moment: the joint, not the muscles, carries those moments)."""
         if model is None:
             model = MusculoskeletalModel(sigma_max=sigma_max)
         elif model.sigma_max != sigma_max:
@@ -70,6 +73,12 @@ class MusculoskeletalUnit:
         if not np.isfinite(tolerance) or tolerance <= 0:
             raise InputError(f"moment tolerance must be positive, got {tolerance}", column="tolerance",
                              allowed="> 0 N·m")
+        for dof in released_dofs:
+            if dof not in DOFS:
+                raise InputError(f"released DOF {dof!r} is not a DOF of the MS model", column="released_dofs",
+                                 allowed=", ".join(DOFS))
+        self.released_dofs = tuple(released_dofs)
+        eps = np.array([np.inf if d in self.released_dofs else tolerance for d in DOFS])
         self.model = model
         self.reserves = dict(reserves or {})
         cols, pcsa_r, names_r = [], [], []
@@ -86,7 +95,7 @@ class MusculoskeletalUnit:
             names_r.append(f"reserve_{dof}")
         self._reserve_R = np.array(cols).T if cols else np.zeros((len(DOFS), 0))
         self.optimizer = StaticOptimizer(np.concatenate([model.pcsa, pcsa_r]), sigma_max=sigma_max,
-                                         tolerance=tolerance, muscle_names=list(model.names) + names_r,
+                                         tolerance=eps, muscle_names=list(model.names) + names_r,
                                          dof_names=DOFS)
         self.last_optimal: OptimizationResult | None = None
 

@@ -17,6 +17,7 @@ One :class:`StanceInputs` holds, per stance instant (``pct`` = % stance, 0 = hee
   neutral pelvis); ``knee_translations`` (n, 3), m: knee_tx_r, knee_ty_r, knee_tz_r
   (tibia relative to femur, in the model's knee joint frames); ``time`` (n,), s.
 * ``body_mass_kg``; ``provenance`` per quantity (kind ``measured`` / ``sourced keypoint`` / ``template`` /
+  ``model`` (computed with the shipped model) /
   ``unspecified`` + free-text detail); ``source`` free text; the imposed ``keypoints`` of a reconstruction.
 
 When ``normalised`` is True the moments (and free moment) are N·m/kg and the GRF is in body weights
@@ -67,7 +68,7 @@ ANGLE_RANGES_DEG: dict[str, tuple[float, float]] = {
 TRANSLATION_RANGE_M = (-0.1, 0.1)
 DEFAULT_MASS_KG = 61.9
 GRAVITY = 9.80665
-PROVENANCE_KINDS = ("measured", "sourced keypoint", "template", "unspecified")
+PROVENANCE_KINDS = ("measured", "sourced keypoint", "template", "model", "unspecified")
 FORMAT_TAG = "kneefmu-stance-inputs: 1"
 
 

@@ -141,7 +141,8 @@ class StaticOptimizer:
     ----------
     pcsa_m2 : (n,) physiological cross-sectional areas in m^2 (> 0).
     sigma_max : maximal active muscle stress, Pa (> 0).
-    tolerance : moment tolerance eps, N·m (scalar or (m,), >= 0).
+    tolerance : moment tolerance eps, N·m (scalar or (m,), >= 0). An entry ``inf`` releases that row: its moment
+        is not constrained (e.g. knee ab/adduction and rotation when the knee unit solves those rotations itself).
     muscle_names : n names (default "muscle0", ...).
     dof_names : m DOF names (default ``DEFAULT_DOF_NAMES`` when ``n_dofs`` is None or 7).
     n_dofs : number of moment rows m (default len(dof_names), else 7).
@@ -189,7 +190,11 @@ class StaticOptimizer:
 
         eps = np.broadcast_to(np.asarray(tolerance, dtype=float), (m,)).copy() \
             if np.ndim(tolerance) == 0 else np.asarray(tolerance, dtype=float)
-        eps = _as_float_array(eps, "tolerance", (m,))
+        if eps.shape != (m,) or np.any(np.isnan(eps)) or np.any(eps == -np.inf):
+            raise InputError(f"'tolerance' must be {m} values >= 0 or inf, got {eps!r}",
+                             allowed=">= 0 N·m, inf = row released")
+        if np.all(np.isinf(eps)):
+            raise InputError("'tolerance' releases every moment row", allowed="at least one finite entry")
         if np.any(eps < 0):
             raise InputError(f"'tolerance' has a negative entry {eps.min()!r} N·m", allowed=">= 0 N·m")
 

@@ -354,7 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
                         f"{DEFAULT_ANKLE_RESERVE:g} N·m)")
     r.add_argument("--free-rotations", action="store_true",
                    help="let the knee unit solve knee ab/adduction and rotation (zero unbalanced moments; the input "
-                        "values are starting points) instead of prescribing them; flexion stays prescribed")
+                        "values are starting points) instead of prescribing them; flexion stays prescribed and the "
+                        "MS unit's knee_add/knee_rot equations are released (the joint carries those moments)")
     r.add_argument("--contact-law", choices=["osim", "linear", "nonlinear"],
                    help="knee contact law: osim (as the .osim says), linear, nonlinear (default: the FMU's)")
     r.add_argument("--out", metavar="FILE.h5", help="results file (default results/<activity>_<method>.h5)")

@@ -176,12 +176,19 @@ class MusculoskeletalModel:
         return MSState(lengths, R, self.passive.forces(lengths), geoms, poses)
 
     def moment_arm_matrix(self, geoms: list[PathGeometry], q: dict[str, float]) -> np.ndarray:
+        """R (7 x n): each path's unit-tension wrench on the bodies distal to a joint, about the joint centre
+        (the same for every coordinate of that joint), projected on each coordinate's direction."""
         R = np.zeros((len(DOFS), len(geoms)))
-        dirs = {j: self.skeleton.coordinate_directions(q, j) for j in ("hip_r", "knee_r", "ankle_r")}
-        for row, dof in enumerate(DOFS):
-            d = dirs[DOF_JOINT[dof]][dof]
-            body_set = distal_bodies(dof)
+        joints = {}
+        for dof in DOFS:
+            joints.setdefault(DOF_JOINT[dof], []).append(dof)
+        for joint, dofs in joints.items():
+            dirs = self.skeleton.coordinate_directions(q, joint)
+            body_set = distal_bodies(dofs[0])
+            origin = dirs[dofs[0]].o
+            rows = [DOFS.index(d) for d in dofs]
             for col, g in enumerate(geoms):
-                F, M = g.body_wrench(body_set, d.o)
-                R[row, col] = F @ d.v + M @ d.w
+                F, M = g.body_wrench(body_set, origin)
+                for row, dof in zip(rows, dofs):
+                    R[row, col] = F @ dirs[dof].v + M @ dirs[dof].w
         return R

@@ -62,9 +62,6 @@ class _Table:
         for lab in labels:
             self.index(lab)
 
-    def line_of_row(self, i: int) -> int:
-        return int(self.row_lines[i]) if len(self.row_lines) else self.first_data_line + i
-
 
 @dataclass(frozen=True)
 class OpenSimTable(_Table):
@@ -84,6 +81,14 @@ class CsvTable(_Table):
     """A CSV table with its comment lines (without the leading '#', stripped)."""
 
     comments: tuple[str, ...] = ()
+
+
+def _header_int(header: dict[str, str], key: str) -> int | None:
+    """An integer header field (nRows, nColumns); None when absent or not an integer (then it is not checked)."""
+    try:
+        return int(header[key])
+    except (KeyError, ValueError):
+        return None
 
 
 def _split(line: str, tabbed: bool) -> list[str]:
@@ -187,22 +192,14 @@ def read_opensim_table(path: str | Path, *, monotonic_time: bool = True) -> Open
         raise InputError("duplicate column label", source=source, line=header_line, column=dup)
     rows = [(j + 1, _split(lines[j], tabbed)) for j in range(i + 1, len(lines)) if lines[j].strip()]
     data, row_lines = _parse_rows(source, labels, rows, monotonic_time)
-    if "nRows" in header:
-        try:
-            n_rows = int(header["nRows"])
-        except ValueError:
-            n_rows = None
-        if n_rows is not None and n_rows != len(rows):
-            raise InputError(f"header says nRows={n_rows} but {len(rows)} data rows were read "
-                             "(truncated file?)", source=source, line=len(lines), column=labels[0])
-    if "nColumns" in header:
-        try:
-            n_cols = int(header["nColumns"])
-        except ValueError:
-            n_cols = None
-        if n_cols is not None and n_cols != len(labels):
-            raise InputError(f"header says nColumns={n_cols} but the label line has {len(labels)} labels",
-                             source=source, line=header_line, column=labels[-1])
+    n_rows = _header_int(header, "nRows")
+    if n_rows is not None and n_rows != len(rows):
+        raise InputError(f"header says nRows={n_rows} but {len(rows)} data rows were read "
+                         "(truncated file?)", source=source, line=len(lines), column=labels[0])
+    n_cols = _header_int(header, "nColumns")
+    if n_cols is not None and n_cols != len(labels):
+        raise InputError(f"header says nColumns={n_cols} but the label line has {len(labels)} labels",
+                         source=source, line=header_line, column=labels[-1])
     if len(rows) == 0:
         raise InputError("no data rows", source=source, line=header_line)
     return OpenSimTable(source=source, labels=tuple(labels), data=data, header_line=header_line,

@@ -24,7 +24,7 @@ import numpy as np
 
 from .errors import InputError, ModelError
 from .osim import Joint, OsimModel
-from .transforms import Transform, rotation_about_axis, rotation_xyz_body
+from .transforms import Transform, rotation_about_axis
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,7 @@ class Skeleton:
         if frame in self.model.bodies or frame == "ground":
             return frame, Transform.identity()
         f = joint.frames.get(frame) or self.model.frames[frame]
-        return f.parent, Transform(rotation_xyz_body(f.orientation), np.asarray(f.translation, float))
+        return f.parent, f.transform()
 
     def parent_body(self, body: str) -> str | None:
         j = self._joint_of.get(body)

@@ -56,7 +56,7 @@ from .ms_model import KNEE_DISTAL, load_muscle_table
 from .osim import OsimModel, load_osim
 from .paths import PathGeometry, PathModel
 from .resources import default_geometry_dir, default_osim_path
-from .transforms import cross_rows, Transform, rotation_about_axis, rotation_vector_to_matrix, rotation_xyz_body, skew
+from .transforms import cross_rows, Transform, rotation_about_axis, rotation_vector_to_matrix, skew
 from .wrapping import parse_wrap_objects
 
 GROUPS = ("femur", "tibia", "patella", "meniscus_medial", "meniscus_lateral")
@@ -287,7 +287,7 @@ class KneeModel:
             f = self.model.frames.get(frame)
         if f is None or f.parent != body:
             raise ModelError(f"joint {joint_name}: frame {frame!r} is not attached to {body}")
-        return Transform(rotation_xyz_body(f.orientation), np.asarray(f.translation, float))
+        return f.transform()
 
     def _meniscus_parent(self, tibia_p: np.ndarray, side: str) -> Transform:
         j = self.model.joints[f"meniscus_{side}_r"]

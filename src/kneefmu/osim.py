@@ -28,6 +28,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from .errors import ModelError
+from .transforms import Transform, rotation_xyz_body
 
 # ----------------------------------------------------------------------------------------------------------------
 # functions of one coordinate
@@ -125,6 +126,10 @@ class OffsetFrame:
     translation: np.ndarray
     orientation: np.ndarray  # xyz body-fixed Euler angles, rad
 
+    def transform(self) -> Transform:
+        """Pose of the frame in its parent body."""
+        return Transform(rotation_xyz_body(self.orientation), np.asarray(self.translation, float))
+
 
 @dataclass(frozen=True)
 class Coordinate:
@@ -214,13 +219,6 @@ class OsimModel:
     ligaments: dict[str, LigamentDef]
     root: ET.Element = field(repr=False)
 
-    def coordinate(self, name: str) -> Coordinate:
-        for j in self.joints.values():
-            for c in j.coordinates:
-                if c.name == name:
-                    return c
-        raise ModelError(f"{self.source}: no coordinate named {name!r}")
-
     def frame_body(self, frame: str, joint: Joint | None = None) -> str:
         """Body to which a frame (body name or offset frame name, looked up in ``joint`` first) is attached."""
         if frame in self.bodies or frame == "ground":
@@ -278,11 +276,12 @@ def _parse_path(gp: ET.Element, owner: str) -> PathDef:
     return PathDef(tuple(pts), wraps)
 
 
-def _opt_float(elem: ET.Element | None, tag: str) -> float | None:
+def _opt_float(elem: ET.Element | None, tag: str, default: float | None = None) -> float | None:
+    """The float in ``elem``'s child ``tag``; ``default`` when the element or the text is missing."""
     if elem is None:
-        return None
+        return default
     t = elem.findtext(tag)
-    return float(t) if t is not None and t.strip() else None
+    return float(t) if t is not None and t.strip() else default
 
 
 def load_osim(path: str | Path) -> OsimModel:
@@ -359,9 +358,9 @@ def load_osim(path: str | Path) -> OsimModel:
                 name, _parse_path(gp, name), float(f.findtext("max_isometric_force")),
                 float(f.findtext("optimal_fiber_length")), float(f.findtext("tendon_slack_length")),
                 float(f.findtext("pennation_angle_at_optimal", "0")),
-                _opt_float(fl, "strain_at_zero_force") or 0.0,
+                _opt_float(fl, "strain_at_zero_force", 0.0),
                 _opt_float(fl, "strain_at_one_norm_force") or 0.7,
                 _opt_float(fl, "stiffness_at_low_force"),
                 _opt_float(fl, "stiffness_at_one_norm_force"),
-                _opt_float(fl, "curviness") if _opt_float(fl, "curviness") is not None else 0.75)
+                _opt_float(fl, "curviness", 0.75))
     return OsimModel(str(path), bodies, frames, joints, muscles, ligaments, root)

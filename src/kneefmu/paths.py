@@ -25,7 +25,7 @@ import numpy as np
 
 from .errors import ModelError
 from .osim import OsimModel, PathDef
-from .transforms import Transform, rotation_xyz_body
+from .transforms import Transform
 from .wrapping import wrap_segment
 
 
@@ -77,8 +77,7 @@ class PathModel:
         self._frame_offsets = []
         for p in path.points:
             if p.frame in model.frames:
-                f = model.frames[p.frame]
-                self._frame_offsets.append(Transform(rotation_xyz_body(f.orientation), np.asarray(f.translation)))
+                self._frame_offsets.append(model.frames[p.frame].transform())
             else:
                 self._frame_offsets.append(None)
         try:

@@ -529,11 +529,8 @@ def from_opensim(ik_mot: str | Path, id_sto: str | Path, grf_mot: str | Path, he
     cop = np.column_stack([np.interp(t, tg, m_x) / fy_t, np.interp(t, tg, py), np.interp(t, tg, m_z) / fy_t])
     free = np.interp(t, tg, tq)
     names = lambda p: f"{Path(p).name}"  # noqa: E731
-    prov = {q: Provenance("measured", f"inverse kinematics, {names(ik_mot)}") for q in ANGLES}
-    if kt is not None:
-        prov.update({q: Provenance("measured", f"inverse kinematics, {names(ik_mot)}") for q in KNEE_TRANSLATIONS})
-    if pel is not None:
-        prov.update({q: Provenance("measured", f"inverse kinematics, {names(ik_mot)}") for q in PELVIS})
+    ik_columns = ANGLES + (KNEE_TRANSLATIONS if kt is not None else ()) + (PELVIS if pel is not None else ())
+    prov = {q: Provenance("measured", f"inverse kinematics, {names(ik_mot)}") for q in ik_columns}
     prov.update({q: Provenance("measured", f"inverse dynamics, {names(id_sto)}") for q in MOMENTS})
     gdet = f"force plate ({force_identifier}*), {names(grf_mot)}, {grf_smoothing_s * 1000:g} ms moving average"
     prov.update({q: Provenance("measured", gdet) for q in GRF + COP + (FREE_MOMENT,)})
@@ -595,9 +592,9 @@ def normalise(inputs: StanceInputs) -> StanceInputs:
 # ------------------------------------------------------------------------------------------------------
 # reconstruction of a curve from a template and sourced keypoints
 # ------------------------------------------------------------------------------------------------------
-def _extremum(fn, kind: str, lo: float = 0.0, hi: float = 100.0) -> tuple[float, float]:
-    """Location and value of the interior max/min of ``fn`` on [lo, hi] (grid 0.01 %, then parabola)."""
-    x = np.linspace(lo, hi, int(round((hi - lo) / 0.01)) + 1)
+def _extremum(fn, kind: str) -> tuple[float, float]:
+    """Location and value of the max/min of ``fn`` on [0, 100] % stance (grid 0.01 %)."""
+    x = np.linspace(0.0, 100.0, 10001)
     y = fn(x)
     i = int(np.argmax(y) if kind == "max" else np.argmin(y))
     return float(x[i]), float(y[i])

@@ -79,7 +79,7 @@ import numpy as np
 import scipy.linalg
 
 from kneefmu.errors import ConvergenceError, InputError, ModelError
-from kneefmu.transforms import rotation_xyz_body
+from kneefmu.transforms import cross_rows, rotation_xyz_body
 
 __all__ = [
     "WrapCylinder",
@@ -326,11 +326,7 @@ def _tangent_bases(y: np.ndarray, hint: np.ndarray) -> np.ndarray:
         t[bad] = tb
         nt[bad] = np.sqrt(np.einsum("ij,ij->i", tb, tb))
     t /= nt[:, None]
-    b = np.empty_like(t)
-    b[:, 0] = y[:, 1] * t[:, 2] - y[:, 2] * t[:, 1]
-    b[:, 1] = y[:, 2] * t[:, 0] - y[:, 0] * t[:, 2]
-    b[:, 2] = y[:, 0] * t[:, 1] - y[:, 1] * t[:, 0]
-    return np.stack((t, b), axis=2)
+    return np.stack((t, cross_rows(y, t)), axis=2)
 
 
 def _objective(x: np.ndarray, p: np.ndarray, s: np.ndarray) -> tuple[float, float]:
@@ -365,10 +361,6 @@ def _sphere_guess(yp: np.ndarray, ys: np.ndarray, side: np.ndarray, n: int) -> n
     _, th1, sweep = max(cands, key=lambda c: c[0])
     frac = np.concatenate(([0.0], np.cumsum(_chord_weights(n))))
     frac[-1] = 1.0
-    # extend by one chord at both ends: the discrete optimum puts the end nodes slightly inside
-    # the regions visible from p and s, and the start must be strictly feasible
-    ext = 0.0
-    frac = -ext + (1.0 + 2.0 * ext) * frac
     th = th1 + sweep * frac
     return np.cos(th)[:, None] * e1 + np.sin(th)[:, None] * e2
 

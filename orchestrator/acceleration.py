@@ -140,7 +140,6 @@ class IQNILS(Accelerator):
         self._old: list[tuple[list[np.ndarray], list[np.ndarray]]] = []   # previous instants, newest first
         self._r_prev: np.ndarray | None = None
         self._xt_prev: np.ndarray | None = None
-        self.last_columns = 0                   # columns used in the last update (after filtering)
 
     def new_instant(self):
         if self.reuse and self._V:
@@ -176,10 +175,8 @@ class IQNILS(Accelerator):
         cap = self.max_columns or x.size
         cols_v, cols_w = cols_v[:cap], cols_w[:cap]
         if not cols_v:
-            self.last_columns = 0
             return x + self.omega0 * r
         V, W = self.qr_filter(np.column_stack(cols_v), np.column_stack(cols_w), self.eps_filter)
-        self.last_columns = V.shape[1]
         if V.shape[1] == 0:
             return x + self.omega0 * r
         Q, R = np.linalg.qr(V)

@@ -16,13 +16,12 @@ import numpy as np
 
 from kneefmu.errors import InputError, KneefmuError, ModelError
 from kneefmu.resources import gait_input_path
-from kneefmu.stance_inputs import (ANGLES, DEFAULT_MASS_KG, StanceInputs, load_stance_csv, resample,
-                                   scale_to_mass)
+from kneefmu.stance_inputs import (ANGLES, DEFAULT_MASS_KG, GRAVITY, GRF, MOMENTS, StanceInputs, load_stance_csv,
+                                   resample, scale_to_mass)
 
 from .master import DEFAULT_ANKLE_RESERVE, DEFAULT_FORCE_TOLERANCE, DEFAULT_METHOD
 
 ACTIVITIES = {"level-walking": "level_walking", "stair-ascent": "stair_ascent"}
-G = 9.80665
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -163,8 +162,6 @@ def cmd_run(args) -> int:
                 rf = ResultsFile.create(out, inputs=run_inputs, activity=args.activity, input_file=src.resolve(),
                                         options=opt_record, muscles=master.muscles,
                                         knee_muscles=master.knee_muscles)
-            elif todo[0] - 1 in done:
-                master.previous_forces = rf.converged_forces(todo[0] - 1, master.knee_muscles)
 
             def on_result(r):
                 rf.write_instant(r)
@@ -201,7 +198,7 @@ def summary_text(out, results, status, n_total, wall, body_mass) -> str:
     if results:
         lines.append(f"  this session: {len(results)} instants, knee solves {sum(its)} (mean {np.mean(its):.1f}, "
                      f"max {max(its)}), wall time {wall:.1f} s")
-    bw = (body_mass or np.nan) * G
+    bw = (body_mass or np.nan) * GRAVITY
     peaks = {}
     for r in results:
         if not r.converged:
@@ -246,7 +243,6 @@ def cmd_report(args) -> int:
 def cmd_export(args) -> int:
     from .results import export_csv, export_sto, load_results
 
-    res = load_results(args.results)
     if args.vtk:
         from .pressure_maps import export_vtk
 
@@ -257,7 +253,7 @@ def cmd_export(args) -> int:
         if not args.out and args.format == "csv" and not args.table:
             return 0
     out = Path(args.out) if args.out else Path(args.results).with_suffix(".csv" if args.format == "csv" else ".sto")
-    (export_csv if args.format == "csv" else export_sto)(res, out)
+    (export_csv if args.format == "csv" else export_sto)(load_results(args.results), out)
     print(f"wrote {out}")
     return 0
 
@@ -282,11 +278,10 @@ def cmd_inputs_show(args) -> int:
     for j, a in enumerate(ANGLES):
         v = np.degrees(inp.angles[:, j])
         print(f"{a + '_deg':28s} {v.min():10.3f} {v.max():10.3f}  deg    {inp.provenance.get(a).kind}")
-    for j, a in enumerate(ANGLES):
+    for j, q in enumerate(MOMENTS):
         v = inp.moments[:, j]
-        q = a + "_moment"
         print(f"{q:28s} {v.min():10.3f} {v.max():10.3f}  {unit_m:6s} {inp.provenance.get(q).kind}")
-    for j, c in enumerate(("grf_r_vx", "grf_r_vy", "grf_r_vz")):
+    for j, c in enumerate(GRF):
         v = inp.grf[:, j]
         print(f"{c:28s} {v.min():10.3f} {v.max():10.3f}  {unit_f:6s} {inp.provenance.get(c).kind}")
     for name in ("cop", "knee_translations", "free_moment", "time"):

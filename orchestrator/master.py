@@ -111,7 +111,6 @@ class FmuInstance:
         self.slave.exitInitializationMode()
         self.time = float(start_time)
         self._state_time: dict[int, float] = {}
-        self.steps = 0
         self.step_time = 0.0
         self._closed = False
 
@@ -206,7 +205,6 @@ class FmuInstance:
         if not dt > 0.0:
             raise ModelError(f"{self.instance_name}: non-positive communication step {dt} at t={self.time}")
         t0 = time.perf_counter()
-        self.steps += 1
         try:
             self.slave.doStep(currentCommunicationPoint=self.time, communicationStepSize=dt)
         except FMICallException as exc:
@@ -371,9 +369,8 @@ class CoupledMaster:
             ms_par["moment_tolerance"] = o.ms_moment_tolerance
         if inputs.body_mass_kg is not None:
             ms_par["body_mass"] = float(inputs.body_mass_kg)
-        self._ms_reserve = float(o.ankle_reserve)
-        if self._ms_reserve:
-            ms_par["ankle_dorsiflexion_reserve"] = self._ms_reserve
+        if o.ankle_reserve:
+            ms_par["ankle_dorsiflexion_reserve"] = float(o.ankle_reserve)
         if o.free_rotations:  # the knee carries its ab/adduction and rotation moments: release those MS rows
             ms_par["balance_knee_secondary"] = False
         self.ms = FmuInstance(ms_fmu, "ms", start_time=t0, parameters=ms_par)
@@ -424,9 +421,6 @@ class CoupledMaster:
         self.f_lo = np.maximum(lo_hi[:, 0], 0.0)
         self.f_hi = lo_hi[:, 1]
         self.ms_default_pose = {n: ms.start(n) for n in ms_in if n.startswith("q_")}
-        known = {f"F_{m}" for m in self.knee_muscles} | {f"q_{a}" for a in ANGLES} | \
-            {"GRF_x", "GRF_y", "GRF_z"} | {f"M_id_{d}" for d in KNEE_DOFS} | {f"q_{c}" for c in PELVIS}
-        self.unset_knee_inputs = [n for n in knee.names("input") if n not in known]
 
     # --- per-instant inputs ----------------------------------------------------------------------------------
     def _row(self, j: int) -> dict[str, np.ndarray]:
@@ -497,22 +491,16 @@ class CoupledMaster:
         backtracks = 0
         try:
             for k in range(o.max_iterations):
-                if res.ms_solves:
-                    self.ms.restore_state(ms_state)
+                if k:
                     self.knee.restore_state(knee_state)
-                self.ms.set(self._ms_inputs(j, m, kout))
-                res.ms_solves += 1
-                ok, why = self.ms.do_step(t_end)
+                ok, why = self._ms_step(res, ms_state, self._ms_inputs(j, m, kout), t_end)
                 while not ok and m_good is not None and backtracks < MAX_BACKTRACKS:
                     # an accelerated step took the demand beyond what the muscles can balance: step back halfway
                     # towards the last feasible demand and restart the acceleration history from there
                     backtracks += 1
                     m = m_good + 0.5 * (m - m_good)
                     self.accelerator.new_instant()
-                    self.ms.restore_state(ms_state)
-                    self.ms.set(self._ms_inputs(j, m, kout))
-                    res.ms_solves += 1
-                    ok, why = self.ms.do_step(t_end)
+                    ok, why = self._ms_step(res, ms_state, self._ms_inputs(j, m, kout), t_end)
                 if not ok:
                     res.reason = f"iteration {k + 1}: {why}"
                     break
@@ -549,7 +537,7 @@ class CoupledMaster:
         if res.converged:
             self.previous_demand = m
             self.previous_knee_out = kout
-            self.previous_forces = np.array([res.ms_outputs[f"F_{mu}"] for mu in self.knee_muscles])
+            self.previous_forces = res.forces(self.knee_muscles)
             res.pressure_maps = self._read_pressure_maps(t_end)
         else:
             self.previous_demand = None
@@ -574,6 +562,15 @@ class CoupledMaster:
     def _knee_moments(kout: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
         """Unbalanced moments U and muscle moments M_mus (knee_flex/add/rot, N·m) from the knee outputs."""
         return (np.array([kout[f"U_{d}"] for d in KNEE_DOFS]), np.array([kout[f"M_mus_{d}"] for d in KNEE_DOFS]))
+
+    def _ms_step(self, res: InstantResult, ms_state, vals: dict, t_end: float) -> tuple[bool, str]:
+        """MS doStep of instant ``res`` with inputs ``vals``; its saved state is restored first when the instant has
+        stepped it already (a repeated doStep at the same communication point). Returns (ok, reason)."""
+        if res.ms_solves:
+            self.ms.restore_state(ms_state)
+        self.ms.set(vals)
+        res.ms_solves += 1
+        return self.ms.do_step(t_end)
 
     def _knee_step(self, j: int, F: np.ndarray, t_end: float) -> tuple[dict[str, float] | None, str]:
         """Knee doStep with forces ``F`` at instant ``j``: (all knee outputs, "") or (None, reason)."""
@@ -606,20 +603,10 @@ class CoupledMaster:
         res, t_end, clock, ms_state, knee_state = self._begin_instant(j, pct)
         pct = res.pct
         U_hist, dF_hist, Fin_hist, Fout_hist = [], [], [], []
-        ms_steps = 0
-
-        def ms_step(vals) -> tuple[bool, str]:
-            nonlocal ms_steps
-            if ms_steps:
-                self.ms.restore_state(ms_state)
-            self.ms.set(vals)
-            ms_steps += 1
-            return self.ms.do_step(t_end)
-
         try:
             F = self.previous_forces
             if F is None:
-                ok, why = ms_step(self._ms_inputs(j, None, None))
+                ok, why = self._ms_step(res, ms_state, self._ms_inputs(j, None, None), t_end)
                 if not ok:
                     res.reason = f"initial MS solve: {why}"
                     return res
@@ -638,7 +625,7 @@ class CoupledMaster:
                 res.residual_moment = float(np.max(np.abs(U)))
                 U_hist.append(U)
                 Fin_hist.append(F.copy())
-                ok, why = ms_step(self._ms_inputs(j, M_mus + U, kout))
+                ok, why = self._ms_step(res, ms_state, self._ms_inputs(j, M_mus + U, kout), t_end)
                 if not ok:
                     res.reason = f"iteration {k + 1}: {why}"
                     break
@@ -660,10 +647,9 @@ class CoupledMaster:
         finally:
             self.ms.free_state(ms_state)
             self.knee.free_state(knee_state)
-            res.ms_solves = ms_steps
             self._finish(res, U_hist, dF_hist, Fin_hist, Fout_hist, clock)
         if res.converged:
-            self.previous_forces = np.array([res.ms_outputs[f"F_{m}"] for m in self.knee_muscles])
+            self.previous_forces = res.forces(self.knee_muscles)
             res.pressure_maps = self._read_pressure_maps(t_end)
         else:
             self.previous_forces = None

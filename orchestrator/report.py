@@ -208,10 +208,7 @@ def pressure_figures(res: Results, out: Path, pressure_at: Sequence[float] | Non
                          f"lateral peak {p[z >= 0].max(initial=0) / 1e6:.2f} MPa")
             plot_pressure_map(ax, mesh, p, view, vmax=vmax, title=f"{what}, {r.pct:g} % stance\n{line}")
             ax.title.set_fontsize(9)
-            files.append(out / f"{stem}_{r.pct:g}.png")
-            fig.tight_layout()
-            fig.savefig(files[-1], dpi=120)
-            plt.close(fig)
+            files.append(_save(fig, out / f"{stem}_{r.pct:g}.png"))
     return files, notes
 
 

@@ -34,7 +34,7 @@ import h5py
 import numpy as np
 
 from kneefmu.errors import InputError
-from kneefmu.stance_inputs import ANGLES, MOMENTS, StanceInputs
+from kneefmu.stance_inputs import ANGLES, GRAVITY, MOMENTS, StanceInputs
 
 SCHEMA_VERSION = 1
 __all__ = ["SCHEMA_VERSION", "ResultsFile", "Results", "InstantRecord", "load_results", "export_csv", "export_sto",
@@ -229,7 +229,7 @@ class Results:
     @property
     def body_weight(self) -> float:
         m = float(self.inputs.get("body_mass_kg", np.nan))
-        return m * 9.80665
+        return m * GRAVITY
 
     @property
     def pct(self) -> np.ndarray:

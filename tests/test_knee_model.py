@@ -215,9 +215,9 @@ def test_batched_paths_match_per_path_loop(km, loads, sol):
     paths = [(g, f, d) for g, f, d in zip(a.ligament_geometry, F, dF) if f or d]
     paths += [(a.muscle_geometry[km.muscle_name(k)], T, 0.0) for k, T in loads.muscle_forces.items()]
     assert any(np.any(g.arc_after) for g, _, _ in paths)  # wrapped paths are part of the comparison
-    r, W, J = np.zeros(N_DOF), {g: np.zeros(6) for g in GROUPS}, np.zeros((N_DOF, N_DOF))
+    W, J = {g: np.zeros(6) for g in GROUPS}, np.zeros((N_DOF, N_DOF))
     for g, f, d in paths:
-        km._path_contribution(g, f, d, refs, r, W, J)
+        km._path_contribution(g, f, d, refs, W, J)
     Wg, J30 = np.zeros((5, 6)), np.zeros((30, 30))
     km._paths_batch([p[0] for p in paths], np.array([p[1] for p in paths]), np.array([p[2] for p in paths]),
                     np.array([refs[g] for g in GROUPS]), Wg, J30)

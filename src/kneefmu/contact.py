@@ -60,7 +60,7 @@ import numpy as np
 
 from .errors import ConvergenceError, InputError, ModelError
 from .mesh import RayGrid, TriMesh
-from .transforms import cross_rows, rotation_xyz_body
+from .transforms import cross_rows, rotation_xyz_body, skew
 
 __all__ = [
     "ContactSurface", "ContactPairSpec", "ContactPair", "ContactResult", "load_contact_surfaces",
@@ -418,10 +418,6 @@ class ContactResult:
         return np.concatenate([self.force_on_casting, self.moment_on_casting])
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 class ContactPair:
     """A casting/target surface pair, precomputed for fast repeated evaluation."""
 
@@ -518,10 +514,10 @@ class ContactPair:
             Ar = A[:, None] * cross_rows(p, n)
             J = np.empty((6, 6))
             J[:3, :] = -An.T @ DP
-            J[:3, :3] -= _skew(F)
+            J[:3, :3] -= skew(F)
             J[3:, :] = -Ar.T @ DP
             pf = p.T @ f
             J[3:, :3] += pf - pf.T
-            J[3:, 3:] -= _skew(F)
+            J[3:, 3:] -= skew(F)
         return ContactResult(pressure, depth, tface, F, M, area, float(P.max()), float(PA.sum() / max(area, 1e-300)),
                              cop, float((e * A).sum()), int(len(idx)), J)

@@ -66,7 +66,11 @@ def _check_vec(name: str, v, n: int = 3) -> np.ndarray:
 def knee_moments_of_loads(skeleton: Skeleton, q: dict[str, float], forces, points, free_moment=None) -> np.ndarray:
     """Generalized forces (knee_flex/add/rot, N·m) that point forces (world) at ``points`` (world) plus a free
     moment apply to the leg below the knee."""
-    dirs = skeleton.coordinate_directions(q, "knee_r")
+    return _knee_moments(skeleton.coordinate_directions(q, "knee_r"), forces, points, free_moment)
+
+
+def _knee_moments(dirs, forces, points, free_moment=None) -> np.ndarray:
+    """:func:`knee_moments_of_loads` with the knee coordinate directions already evaluated."""
     o = dirs[KNEE_ROT_COORDS[0]].o
     F = np.atleast_2d(np.asarray(forces, float))
     P = np.atleast_2d(np.asarray(points, float))
@@ -118,5 +122,5 @@ def grf_application_point(skeleton: Skeleton, q: dict[str, float], grf, knee_mom
         r = r0 + lam * F
     W_all = [F] + weights
     P_all = [r] + com
-    tau_rep = -knee_moments_of_loads(skeleton, q, W_all, P_all, M_free)
+    tau_rep = -_knee_moments(dirs, W_all, P_all, M_free)
     return GRFApplication(F, r, X_c.inverse().apply(r), M_free, tau, tau_rep)

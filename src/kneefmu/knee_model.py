@@ -50,6 +50,7 @@ import numpy as np
 
 from .contact import ContactPair, ContactResult, load_contact_pairs, load_contact_surfaces
 from .errors import InputError, ModelError
+from .external_loads import WEIGHT_BODIES
 from .kinematics import Skeleton, joint_local_transform
 from .ligaments import LigamentBundle, bundle_force, load_ligament_bundles
 from .ms_model import KNEE_DISTAL, load_muscle_table
@@ -75,7 +76,6 @@ DOF_LABELS = (["tibia F" + a for a in "xyz"] + [f"{g} {k}{a}" for g in ("patella
               "meniscus_lateral") for k in ("M", "F") for a in "xyz"])
 PRESCRIBED_COORDS = ("knee_flex_r", "knee_add_r", "knee_rot_r", "hip_flex_r", "hip_add_r", "hip_rot_r",
                      "ankle_flex_r", "pelvis_tilt", "pelvis_list", "pelvis_rot")
-QUADRICEPS = ("recfem_r", "vasint_r", "vaslat_r", "vasmed_r")
 TIBIA_BODIES = ("tibia_proximal_r", "tibia_r", "talus_r", "calcn_r", "toes_r")
 KNEE_ROT = ("knee_flex_r", "knee_add_r", "knee_rot_r")
 
@@ -156,7 +156,6 @@ class Assembly:
     residual: np.ndarray
     jacobian: np.ndarray | None
     poses: dict[str, Transform]
-    wrenches: dict[str, np.ndarray]  # group -> [M about ref point; F] (femur frame), all loads
     ligament_forces: np.ndarray
     ligament_lengths: np.ndarray
     ligament_geometry: list[PathGeometry]
@@ -408,8 +407,8 @@ class KneeModel:
         np.add.at(J4[:, :, :3, :3], (gi, gi), _skew_many(f) @ _skew_many(arm))
 
     def _path_contribution(self, g: PathGeometry, T: float, dT: float, refs: dict[str, np.ndarray],
-                           r: np.ndarray, W: dict[str, np.ndarray], J: np.ndarray | None) -> None:
-        """Add a path of tension T (dT = dT/dL) to residual r, group wrenches W and Jacobian J."""
+                           W: dict[str, np.ndarray], J: np.ndarray | None) -> None:
+        """Add a path of tension T (dT = dT/dL) to the group wrenches W and the Jacobian J."""
         pts = g.points
         k = len(pts)
         groups = [BODY_GROUP[b] for b in g.bodies]
@@ -455,7 +454,7 @@ class KneeModel:
                 J[np.ix_(ith, ith)] += skew(f[i]) @ sa
         J += E @ K @ G
 
-    def _contact_contribution(self, pair: ContactPair, poses, refs, r, W, J, keep: dict) -> None:
+    def _contact_contribution(self, pair: ContactPair, poses, W, J, keep: dict) -> None:
         gc, gt = BODY_GROUP[pair.casting.body], BODY_GROUP[pair.target.body]
         XC, XT = poses[pair.casting.body], poses[pair.target.body]
         Xrel = XT.inverse() @ XC
@@ -507,8 +506,8 @@ class KneeModel:
             if Fl[i] == 0.0 and dFl[i] == 0.0:
                 continue
             if jacobian and self.wrap_jacobian == "fd" and bool(np.any(gg.arc_after)):
-                self._path_contribution(gg, Fl[i], dFl[i], refs, r, W, None)
-                J += self._fd_path_jacobian(self.ligaments[i], s, q, lig=i)
+                self._path_contribution(gg, Fl[i], dFl[i], refs, W, None)
+                J += self._fd_path_jacobian(self.ligaments[i], s, q)
             else:
                 batch.append(gg)
                 bT.append(Fl[i])
@@ -539,7 +538,7 @@ class KneeModel:
         Rw = self.R_world_fd.T
         ext = []
         down = Rw @ np.array([0.0, -1.0, 0.0])
-        for body, w in (("tibia_r", loads.tibia_weight), ("calcn_r", loads.foot_weight)):
+        for body, w in zip(WEIGHT_BODIES, (loads.tibia_weight, loads.foot_weight)):
             if w:
                 ext.append((poses[body].apply(self.model.bodies[body].mass_center), scale * w * down))
         if np.any(loads.grf):
@@ -554,14 +553,14 @@ class KneeModel:
         # contact
         cres: dict[str, ContactResult] = {}
         for pair in self.contact_pairs:
-            self._contact_contribution(pair, poses, refs, r, W, J, cres)
+            self._contact_contribution(pair, poses, W, J, cres)
         for g in GROUPS[1:]:
             r += self._Q[g].T @ W[g]
         tibia_tau = np.array([W["tibia"][:3] @ self.knee_dirs[c][0] + W["tibia"][3:] @ self.knee_dirs[c][1]
                               for c in KNEE_ROT])
-        return Assembly(r, J, poses, W, Fl, L, geoms, mgeo, cres, tibia_tau, muscle_tau)
+        return Assembly(r, J, poses, Fl, L, geoms, mgeo, cres, tibia_tau, muscle_tau)
 
-    def _fd_path_jacobian(self, bundle: LigamentBundle, s: KneeState, q, lig: int, h: float = 1e-6) -> np.ndarray:
+    def _fd_path_jacobian(self, bundle: LigamentBundle, s: KneeState, q, h: float = 1e-6) -> np.ndarray:
         """Central-difference Jacobian of one ligament bundle's contribution to the residual."""
         groups = {BODY_GROUP[b] for b in bundle.path.bodies} - {"femur"}
         cols = [c for gname in groups for c in GROUP_DOFS[gname][0] + GROUP_DOFS[gname][1]]
@@ -578,7 +577,7 @@ class KneeModel:
                 F, dF = bundle.force(gg.length)
                 W = {gname: np.zeros(6) for gname in GROUPS}
                 rr = np.zeros(N_DOF)
-                self._path_contribution(gg, F, dF, refs, rr, W, None)
+                self._path_contribution(gg, F, dF, refs, W, None)
                 for gname in GROUPS[1:]:
                     rr += self._Q[gname].T @ W[gname]
                 rs.append(rr)

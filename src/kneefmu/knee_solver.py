@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import ConvergenceError, InputError
-from .knee_model import DOF_LABELS, N_DOF, Assembly, KneeLoads, KneeModel, KneeState
+from .knee_model import DOF_LABELS, Assembly, KneeLoads, KneeModel, KneeState
 from .ligaments import group_forces
 from .ms_model import KNEE_DISTAL
 
@@ -269,16 +269,9 @@ def _homotopy(model, coords0: dict, pose0: dict, loads0: KneeLoads, pose1: dict,
         model.set_prescribed({k: (1.0 - t) * full0.get(k, 0.0) + t * full1.get(k, 0.0) for k in keys})
         lt = _blend_loads(model, loads0, loads1, t) if t < 1.0 else loads1
         try:
-            loose = INTERMEDIATE_TOL_FACTOR if t < 1.0 else 1.0
-            s, a, n = newton(model, model.state_from_coordinates(coords), lt, 1.0, loose * tol_force,
-                             loose * tol_moment, max_iter)
-        except ConvergenceError as exc:
-            best = (exc.details or {}).get("best")
-            if t < 1.0 and best is not None and _near(best[1].residual, loose * tol_force, loose * tol_moment):
-                s, a = best  # an intermediate step is only a starting point (see _continuation)
-                iters += int(exc.details.get("iteration", 0))
-                coords, done = model.coordinates_of(s), t
-                continue
+            s, a, n, stalled = _step(model, model.state_from_coordinates(coords), lt, 1.0, tol_force, tol_moment,
+                                     max_iter, intermediate=t < 1.0)
+        except ConvergenceError:
             failed = min(failed, t - done)
             dt *= 0.5
             if dt < min_step:
@@ -286,7 +279,7 @@ def _homotopy(model, coords0: dict, pose0: dict, loads0: KneeLoads, pose1: dict,
             continue
         iters += n
         coords, done = model.coordinates_of(s), t
-        if n <= 6:
+        if n <= 6 and not stalled:
             dt = min(2.0 * dt, 0.5, 0.5 * failed)  # never retry a step length that has failed
     return s, a, iters
 
@@ -338,6 +331,22 @@ def _near(r: np.ndarray, tol_f: float, tol_m: float) -> bool:
     return _converged(r, NEAR_FACTOR * tol_f, NEAR_FACTOR * tol_m)
 
 
+def _step(model, s, loads, scale, tol_force, tol_moment, max_iter, *, intermediate: bool):
+    """One load-stepping / continuation step: Newton from ``s``. An intermediate step is only a starting point: it
+    uses INTERMEDIATE_TOL_FACTOR x the tolerances, and one that stalls close to equilibrium (:func:`_near`; typically
+    at a jump of the contact force, a triangle whose ray leaves the target mesh) is good enough. Returns
+    (state, assembly, iterations, stalled); raises ConvergenceError otherwise."""
+    loose = INTERMEDIATE_TOL_FACTOR if intermediate else 1.0
+    try:
+        s, a, n = newton(model, s, loads, scale, loose * tol_force, loose * tol_moment, max_iter)
+        return s, a, n, False
+    except ConvergenceError as exc:
+        best = (exc.details or {}).get("best")
+        if intermediate and best is not None and _near(best[1].residual, loose * tol_force, loose * tol_moment):
+            return best[0], best[1], int(exc.details.get("iteration", 0)), True
+        raise
+
+
 def _continuation(model, s, loads, load_steps, tol_force, tol_moment, max_iter):
     """Load stepping (a failed step is halved)."""
     iters, done = 0, 0.0
@@ -347,23 +356,14 @@ def _continuation(model, s, loads, load_steps, tol_force, tol_moment, max_iter):
     a = None
     while queue:
         lam = queue[0]
-        loose = INTERMEDIATE_TOL_FACTOR if lam < 1.0 else 1.0  # intermediate steps are only starting points
         try:
-            s, a, n = newton(model, s, loads, lam, loose * tol_force, loose * tol_moment,
-                             max_iter if lam >= 1.0 else min(max_iter, INTERMEDIATE_MAX_ITER))
+            s, a, n, _ = _step(model, s, loads, lam, tol_force, tol_moment,
+                               max_iter if lam >= 1.0 else min(max_iter, INTERMEDIATE_MAX_ITER),
+                               intermediate=lam < 1.0)
             iters += n
             done = lam
             queue = queue[1:]
-        except ConvergenceError as exc:
-            best = (exc.details or {}).get("best")
-            if lam < 1.0 and best is not None and _near(best[1].residual, loose * tol_force, loose * tol_moment):
-                # an intermediate step is only a starting point: one that stalls close to equilibrium (typically
-                # at a jump of the contact force, a triangle whose ray leaves the target mesh) is good enough
-                s, a = best
-                iters += int(exc.details.get("iteration", 0))
-                done = lam
-                queue = queue[1:]
-                continue
+        except ConvergenceError:
             if lam - done < MIN_LOAD_STEP or lam == 0.0:
                 raise
             queue = [0.5 * (done + lam)] + queue

@@ -16,7 +16,7 @@ Conventions
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
@@ -262,7 +262,6 @@ class RayGrid:
     reach: float
     cell: float | None = None
     dilation: float | None = None
-    _built: bool = field(default=False, init=False, repr=False)
 
     def __post_init__(self):
         if not (self.reach > 0):
@@ -310,7 +309,6 @@ class RayGrid:
         table[np.repeat(np.arange(len(ucell)), cnt), col] = face
         self._c_table = table
         self._c_ucell = ucell
-        self.max_candidates = maxc
 
     def _build_seeds(self):
         m, h = self.mesh, float(self.cell)

@@ -73,7 +73,7 @@ def build_fmu(slave_script: Path, dest_dir: Path, project_files: Iterable[Path] 
     try:
         importlib.invalidate_caches()
         fmu = FmuBuilder.build_FMU(slave_script, dest=dest_dir, project_files=[Path(p) for p in project_files],
-                                   **{k: v for k, v in CAPABILITIES.items()})
+                                   **CAPABILITIES)
     finally:
         # the builder imports the script as a top-level module and prepends its folder to sys.path; undo both so
         # that loading the FMU later in this process imports the copy inside the FMU
@@ -82,7 +82,7 @@ def build_fmu(slave_script: Path, dest_dir: Path, project_files: Iterable[Path] 
         if previous is not None:
             sys.modules[module_name] = previous
     fmu = Path(fmu)
-    postprocess_fmu(fmu, CAPABILITIES)
+    postprocess_fmu(fmu)
     if validate:
         from fmpy.validation import validate_fmu
 

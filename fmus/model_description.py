@@ -315,22 +315,13 @@ def _strip_whitespace(el: Element) -> None:
             child.tail = None
 
 
-def postprocess_fmu(fmu_path: Path, capabilities: Mapping[str, bool] | None = None) -> Path:
-    """Rewrite modelDescription.xml inside ``fmu_path`` with :func:`finalize_model_description` applied.
-
-    ``capabilities`` optionally overrides CoSimulation attributes (e.g. canSerializeFMUstate=True).
-    """
+def postprocess_fmu(fmu_path: Path) -> Path:
+    """Rewrite modelDescription.xml inside ``fmu_path`` with :func:`finalize_model_description` applied (the
+    CoSimulation capability flags are pythonfmu's, set by the builder)."""
     fmu_path = Path(fmu_path)
-    with zipfile.ZipFile(fmu_path, "r") as zin:
-        root = fromstring(zin.read("modelDescription.xml"))
+    root = read_fmu_model_description(fmu_path)
     _strip_whitespace(root)
     finalize_model_description(root)
-    if capabilities:
-        cs = root.find("CoSimulation")
-        if cs is None:
-            raise ModelError(f"{fmu_path}: modelDescription has no CoSimulation element")
-        for key, value in capabilities.items():
-            cs.set(key, str(bool(value)).lower())
     xml = to_pretty_xml(root)
     with tempfile.NamedTemporaryFile(dir=fmu_path.parent, suffix=".fmu", delete=False) as tmp:
         tmp_path = Path(tmp.name)

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import shutil
 import sys
-import xml.etree.ElementTree as ET
 from dataclasses import replace
 from pathlib import Path
 
@@ -30,6 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
+from kneefmu.osim import load_osim  # noqa: E402
 from kneefmu.stance_inputs import (ANGLES, GRF, MOMENTS, PELVIS, DEFAULT_MASS_KG, Keypoint, Provenance,  # noqa: E402
                                    StanceInputs, from_opensim, normalise, reconstruct_curve, save_stance_csv,
                                    scale_to_mass)
@@ -86,8 +86,7 @@ NOT_IMPOSED: list[tuple[str, str]] = [
 
 
 def model_mass(osim: Path) -> float:
-    root = ET.parse(osim).getroot()
-    return float(sum(float(b.findtext("mass") or 0.0) for b in root.iter("Body")))
+    return float(sum(b.mass for b in load_osim(osim).bodies.values()))
 
 
 def build_level_walking(shared: Path) -> StanceInputs:

@@ -19,8 +19,6 @@ from kneefmu.stance_inputs import ANGLES, KNEE_TRANSLATIONS, load_stance_csv, re
 
 OUT = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "knee_fmu_reference.json"
 CASES = [("level_walking", 20.0, 1.0), ("level_walking", 20.0, 1.3), ("stair_ascent", 25.0, 1.0)]
-OUTPUTS = ("U", "M_mus", "tf_med_F", "tf_lat_F", "pf_F", "lig_ACL", "lig_PT", "q_knee_tx_r", "q_knee_ty_r",
-           "q_pf_tx_r")
 
 
 def case_inputs(ms: MusculoskeletalUnit, knee: KneeUnit, activity: str, pct: float, scale: float) -> dict:

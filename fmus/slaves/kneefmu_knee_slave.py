@@ -32,15 +32,15 @@ import os
 
 import numpy as np
 
-from kneefmu.knee_unit import CONTACT_LAWS, KneeUnit
 from kneefmu import knee_model
+from kneefmu.knee_model import KNEE_ROT
+from kneefmu.knee_unit import CONTACT_LAWS, POSE_INPUTS as POSE, KneeUnit
 from kneefmu.ligaments import ligament_group
-from kneefmu_fmus.names import insertion_variable_stem
+from kneefmu.ms_model import KNEE_DISTAL
+from kneefmu.stance_inputs import PELVIS
+from kneefmu_fmus.names import coordinate_unit, insertion_variable_names
 from kneefmu_fmus.slave_base import KneefmuSlave, array_names
 
-POSE = ("hip_flex_r", "hip_add_r", "hip_rot_r", "knee_flex_r", "knee_add_r", "knee_rot_r", "ankle_flex_r")
-KNEE_ROT = ("knee_flex_r", "knee_add_r", "knee_rot_r")
-PELVIS = ("pelvis_tilt", "pelvis_list", "pelvis_rot")
 COMPARTMENTS = {"tf_medial": "tf_med", "tf_lateral": "tf_lat", "tf": "tf", "pf": "pf", "mf_med": "mf_med",
                 "mt_med": "mt_med", "mf_lat": "mf_lat", "mt_lat": "mt_lat"}
 CONTACT_FIELDS = (("F", "N", "Contact force magnitude"), ("Fx", "N", "Contact force x (femur_distal_r)"),
@@ -104,17 +104,15 @@ class KneeModel(KneefmuSlave):
         for name, path in km.muscle_paths.items():
             mi = km.muscle_table_index[name]
             for k, body, _ in path.local_points({}):
-                if body in ("tibia_proximal_r", "tibia_r", "talus_r", "calcn_r", "toes_r", "patella_r"):
-                    stem = insertion_variable_stem(name, path.path.points[k].name)
+                if body in KNEE_DISTAL:
                     self._ins_keys.append((mi, k))
-                    ins_names += [f"{stem}_x", f"{stem}_y", f"{stem}_z"]
+                    ins_names += insertion_variable_names(name, path.path.points[k].name)
         self.add_real_array("ins", ins_names, causality="output", unit="m", start=0.0,
                             description="Deformed insertion (femur_r frame) of a knee-crossing muscle path point")
         self._coord_names = km.free_coordinate_names()
         self.coords = np.zeros(len(self._coord_names))
         for i, c in enumerate(self._coord_names):
-            self._add_element("coords", i, f"q_{c}", "m" if c.endswith(("_tx_r", "_ty_r", "_tz_r")) else "rad",
-                              f"Secondary kinematics: OpenSim coordinate {c}")
+            self._add_element("coords", i, f"q_{c}", coordinate_unit(c), f"Secondary kinematics: OpenSim coordinate {c}")
         self._contact_names = [f"{short}_{fld}" for short in COMPARTMENTS.values() for fld, _, _ in CONTACT_FIELDS]
         self.contact_out = np.zeros(len(self._contact_names))
         i = 0

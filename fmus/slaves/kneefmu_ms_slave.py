@@ -25,10 +25,10 @@ import numpy as np
 from kneefmu.errors import ConvergenceError
 from kneefmu.ms_model import DOFS, POSE_COORDS, MusculoskeletalModel
 from kneefmu.ms_unit import DEFAULT_MOMENT_TOLERANCE, MusculoskeletalUnit
-from kneefmu_fmus.names import insertion_variable_stem
+from kneefmu.stance_inputs import GRAVITY
+from kneefmu_fmus.names import coordinate_unit, insertion_variable_names
 from kneefmu_fmus.slave_base import KneefmuSlave, array_names
 
-G = 9.80665
 STATUS_CODES = {"optimal": 0, "infeasible": 1, "failed": 2}
 
 
@@ -51,15 +51,13 @@ class MusculoskeletalOptimizer(KneefmuSlave):
         defaults = [sk.coordinates[c].default for c in POSE_COORDS]
         self.pose_values = np.array(defaults, dtype=float)
         for i, c in enumerate(POSE_COORDS):
-            unit = "m" if c.endswith(("_tx_r", "_ty_r", "_tz_r")) else "rad"
-
             def getter(i=i):
                 return float(self.pose_values[i])
 
             def setter(v, i=i):
                 self.pose_values[i] = v
 
-            self.add_real(f"q_{c}", causality="input", unit=unit, start=defaults[i], min=lo[i], max=hi[i],
+            self.add_real(f"q_{c}", causality="input", unit=coordinate_unit(c), start=defaults[i], min=lo[i], max=hi[i],
                           description=f"Pose coordinate {c} (OpenSim coordinate of smith2019)", getter=getter,
                           setter=setter)
         self.insertions = self.model.insertion_points()
@@ -70,8 +68,7 @@ class MusculoskeletalOptimizer(KneefmuSlave):
             body = self.model.paths[i].point_bodies[k]
             loc = dict((j, l) for j, _, l in self.model.paths[i].local_points({}))[k]
             x = X_femur_inv.apply(default_state.body_poses[body].apply(loc))
-            stem = insertion_variable_stem(muscle, point)
-            ins_names += [f"{stem}_x", f"{stem}_y", f"{stem}_z"]
+            ins_names += insertion_variable_names(muscle, point)
             ins_start += list(x)
         self.add_real_array("ins", ins_names, causality="input", unit="m", start=ins_start, min=-1.0, max=1.0,
                             description="Deformed insertion (femur_r frame) of a knee-crossing muscle path point")
@@ -90,7 +87,6 @@ class MusculoskeletalOptimizer(KneefmuSlave):
         self.add_boolean("use_deformed_insertions", causality="parameter", variability="tunable", start=False,
                          description="Take the tibia/patella/foot path points of knee-crossing muscles from the "
                                      "ins_* inputs instead of from the knee pose")
-        n = len(names)
         self.add_real_array("F", array_names("F_", names), causality="output", unit="N", start=0.0,
                             description="Muscle force (tension)")
         self.add_real_array("act", array_names("a_", names), causality="output", unit="1", start=0.0,
@@ -111,14 +107,15 @@ class MusculoskeletalOptimizer(KneefmuSlave):
                          description="Ipopt iterations of the last solve")
         self.add_real("solve_time", causality="output", unit="s", start=0.0, depends_on=[],
                       description="Wall time of the last solve")
-        assert len(self.F) == n
         self.unit: MusculoskeletalUnit | None = None
         self._unit_key = None
         self.warm = None
         self.register_internal_state("warm")
 
     def _make_unit(self) -> MusculoskeletalUnit:
-        model = self.model if self.model.sigma_max == self.sigma_max else MusculoskeletalModel(sigma_max=self.sigma_max)
+        if self.model.sigma_max != self.sigma_max:
+            self.model = MusculoskeletalModel(sigma_max=self.sigma_max)
+        model = self.model
         reserves = {"ankle_flex_r": self.ankle_dorsiflexion_reserve} if self.ankle_dorsiflexion_reserve > 0 else None
         self._unit_key = self._settings()
         released = () if self.balance_knee_secondary else ("knee_add_r", "knee_rot_r")
@@ -152,7 +149,7 @@ class MusculoskeletalOptimizer(KneefmuSlave):
                                    residual=float(opt.max_violation))
         self.F[:] = res.forces
         self.act[:] = res.activations
-        self.Fbw[:] = res.forces / (self.body_mass * G)
+        self.Fbw[:] = res.forces / (self.body_mass * GRAVITY)
         self.M_mus[:] = res.muscle_moments
         self.M_reserve_ankle_flex_r = float(res.reserve_moments[DOFS.index("ankle_flex_r")])
         self.cost = float(opt.cost)

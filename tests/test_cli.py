@@ -9,23 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kneefmu_fmus.build import SLAVES_DIR, build_fmu
 from kneefmu_orchestrator.cli import main, parse_pct
 from kneefmu_orchestrator.results import load_results
-
-sys.path.insert(0, str(Path(__file__).parent))
-from test_master import KNEE_DOUBLE  # noqa: E402  (the knee test double)
 
 pytestmark = pytest.mark.fmu
 
 
 @pytest.fixture(scope="module")
-def fmus(tmp_path_factory):
-    dest = tmp_path_factory.mktemp("cli_fmus")
-    script = tmp_path_factory.mktemp("cli_src") / "kneefmu_testknee_slave.py"
-    script.write_text(KNEE_DOUBLE)
-    return ["--ms-fmu", str(build_fmu(SLAVES_DIR / "kneefmu_ms_slave.py", dest)),
-            "--knee-fmu", str(build_fmu(script, dest / "double"))]
+def fmus(ms_fmu, knee_double_fmu):
+    return ["--ms-fmu", str(ms_fmu), "--knee-fmu", str(knee_double_fmu)]
 
 
 def test_parse_pct():

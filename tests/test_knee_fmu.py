@@ -13,7 +13,6 @@ from fmpy.validation import validate_fmu
 
 from kneefmu_orchestrator.master import FmuInstance
 from kneefmu.knee_unit import KneeUnit
-from kneefmu_fmus.build import build_fmu
 
 pytestmark = pytest.mark.fmu
 
@@ -23,8 +22,8 @@ KNEE_ROT = ("knee_flex_r", "knee_add_r", "knee_rot_r")
 
 
 @pytest.fixture(scope="module")
-def fmu_path(tmp_path_factory):
-    return build_fmu(ROOT / "fmus" / "slaves" / "kneefmu_knee_slave.py", tmp_path_factory.mktemp("fmu"))
+def fmu_path(knee_fmu):
+    return knee_fmu
 
 
 def _inputs(case) -> dict:
@@ -42,7 +41,7 @@ def _outputs(drv: FmuInstance) -> dict:
                                             "q_knee_ty_r", "q_pf_tx_r")}}
 
 
-def test_model_description(fmu_path):
+def test_model_description(fmu_path, ms_fmu):
     assert validate_fmu(str(fmu_path)) == []
     md = read_model_description(str(fmu_path))
     v = {x.name: x for x in md.modelVariables}
@@ -50,8 +49,7 @@ def test_model_description(fmu_path):
     assert v["U_knee_flex_r"].unit == "N.m" and v["tf_med_area"].unit == "m2" and v["pf_p_peak"].unit == "Pa"
     assert v["q_knee_tx_r"].unit == "m" and v["q_pf_flex_r"].unit == "rad" and v["F_vasmed_r"].unit == "N"
     # the interface connects one-to-one with the MS FMU
-    ms = read_model_description(str(build_fmu(ROOT / "fmus" / "slaves" / "kneefmu_ms_slave.py",
-                                              fmu_path.parent)))
+    ms = read_model_description(str(ms_fmu))
     ms_in = {x.name for x in ms.modelVariables if x.causality == "input"}
     ms_out = {x.name for x in ms.modelVariables if x.causality == "output"}
     knee_in = {x.name for x in md.modelVariables if x.causality == "input"}

@@ -10,95 +10,14 @@ import pytest
 
 from kneefmu.resources import gait_input_path
 from kneefmu.stance_inputs import load_stance_csv, resample
-from kneefmu_fmus.build import SLAVES_DIR, build_fmu
 from kneefmu_orchestrator.master import CoupledMaster, FmuInstance, MasterOptions
 
 pytestmark = pytest.mark.fmu
 
-#: A knee test double with the KneeModel interface (not the product knee): the muscle knee moments are computed
-#: with the MS model's moment arms, and "soft tissue" carries the fraction ``share`` of them, so that
-#: U = M_id - (1 - share) M_mus(F). The coupled fixed point is R_knee F = M_id / (1 - share) (a contraction of
-#: rate ``share`` on the knee rows). ``committed`` counts doSteps since start, kept in the FMU state, so a master
-#: that restores the state before every repeated doStep ends with committed = number of instants.
-#: sum(F) > ``fail_above`` raises ConvergenceError -> Discard.
-KNEE_DOUBLE = '''
-import numpy as np
-from kneefmu.errors import ConvergenceError
-from kneefmu.ms_model import KNEE_POSE_COORDS, MusculoskeletalModel
-from kneefmu_fmus.slave_base import KneefmuSlave, array_names
-
-ANG = ("hip_flex_r", "hip_add_r", "hip_rot_r", "knee_flex_r", "knee_add_r", "knee_rot_r", "ankle_flex_r")
-KD = ("knee_flex_r", "knee_add_r", "knee_rot_r")
-
-
-class KneeModel(KneefmuSlave):
-    author = "kneefmu tests"
-    description = "knee test double"
-
-    def __init__(self, **kwargs):
-        super().__init__(**kwargs)
-        self.model = MusculoskeletalModel()
-        self.idx = list(self.model.knee_crossing)
-        self.mus = [self.model.names[i] for i in self.idx]
-        self.add_real_array("F", array_names("F_", self.mus), causality="input", unit="N", start=0.0, min=0.0,
-                            max=20000.0, description="muscle force")
-        self.q = np.zeros(7)
-        self.add_real_array("q", array_names("q_", ANG), causality="input", unit="rad", start=0.0, min=-3.0,
-                            max=3.0, description="angle")
-        self.grf = np.zeros(3)
-        self.add_real_array("grf", ["GRF_x", "GRF_y", "GRF_z"], causality="input", unit="N", start=0.0,
-                            description="GRF")
-        self.mid = np.zeros(3)
-        self.add_real_array("mid", array_names("M_id_", KD), causality="input", unit="N.m", start=0.0,
-                            description="ID knee moment")
-        self.add_integer("contact_law", causality="parameter", start=1, min=0, max=1, description="law")
-        self.add_real("force_tolerance", causality="parameter", start=0.1, unit="N", description="tol")
-        self.add_real("moment_tolerance", causality="parameter", start=0.01, unit="N.m", description="tol")
-        self.add_integer("max_iterations", causality="parameter", start=50, min=1, description="iters")
-        self.add_real("share", causality="parameter", start=0.5, min=0.0, max=0.95, description="share")
-        self.add_real("fail_above", causality="parameter", start=1e9, unit="N", description="fail")
-        self.add_real_array("U", array_names("U_", KD), causality="output", unit="N.m", start=0.0,
-                            description="unbalanced")
-        self.add_real_array("Mm", array_names("M_mus_", KD), causality="output", unit="N.m", start=0.0,
-                            description="muscle moment")
-        sk = self.model.skeleton
-        sec = [c for c in KNEE_POSE_COORDS if c not in KD]
-        self.sec_names = sec
-        self.sec = np.array([sk.coordinates[c].default for c in sec])
-        self.add_real_array("sec", array_names("q_", sec), causality="output", unit="m", start=0.0,
-                            description="secondary pose")
-        self.add_real("tf_med_F", causality="output", unit="N", start=0.0, description="contact")
-        self.add_real("tibia_equilibrium_error", causality="output", unit="N", start=0.0, description="err")
-        self.add_integer("committed", causality="output", start=0, description="doSteps kept")
-        self.ncommit = 0
-        self.register_internal_state("ncommit")
-
-    def step(self, t, dt):
-        if float(np.sum(self.F)) > self.fail_above:
-            raise ConvergenceError("test double: total muscle force above fail_above", residual=1.0)
-        pose = {c: float(v) for c, v in zip(ANG, self.q)}
-        pose.update({c: float(v) for c, v in zip(self.sec_names, self.sec)})
-        R = self.model.evaluate(pose).moment_arms[3:6][:, self.idx]
-        self.Mm[:] = R @ self.F
-        self.U[:] = self.mid - (1.0 - self.share) * self.Mm
-        self.tf_med_F = float(np.sum(self.F))
-        self.tibia_equilibrium_error = 0.0
-        self.ncommit += 1
-        self.committed = self.ncommit
-        return True
-'''
-
 
 @pytest.fixture(scope="session")
-def fmus(tmp_path_factory):
-    dest = tmp_path_factory.mktemp("orch_fmus")
-    src = tmp_path_factory.mktemp("orch_src")
-    script = src / "kneefmu_testknee_slave.py"
-    script.write_text(KNEE_DOUBLE)
-    out = {"ms": build_fmu(SLAVES_DIR / "kneefmu_ms_slave.py", dest), "double": build_fmu(script, dest / "double")}
-    real = SLAVES_DIR / "kneefmu_knee_slave.py"
-    out["knee"] = build_fmu(real, dest) if real.is_file() else None
-    return out
+def fmus(ms_fmu, knee_fmu, knee_double_fmu):
+    return {"ms": ms_fmu, "double": knee_double_fmu, "knee": knee_fmu}
 
 
 @pytest.fixture(scope="module")

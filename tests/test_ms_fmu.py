@@ -14,7 +14,6 @@ from kneefmu_orchestrator.master import FmuInstance
 
 from kneefmu.ms_model import DOFS, POSE_COORDS
 from kneefmu.ms_unit import MusculoskeletalUnit
-from kneefmu_fmus.build import build_fmu
 
 pytestmark = pytest.mark.fmu
 
@@ -23,8 +22,8 @@ FIXTURE = ROOT / "tests" / "fixtures" / "ms_fmu_reference.json"
 
 
 @pytest.fixture(scope="module")
-def fmu_path(tmp_path_factory):
-    return build_fmu(ROOT / "fmus" / "slaves" / "kneefmu_ms_slave.py", tmp_path_factory.mktemp("fmu"))
+def fmu_path(ms_fmu):
+    return ms_fmu
 
 
 @pytest.fixture(scope="module")

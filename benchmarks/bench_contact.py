@@ -11,25 +11,15 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 
 from kneefmu.contact import ContactPair, load_contact_pairs, load_contact_surfaces
+from kneefmu.knee_model import zxy_matrix
+from kneefmu.resources import default_geometry_dir, default_osim_path
 
-ROOT = Path(__file__).resolve().parents[1]
-OSIM = ROOT / "models" / "smith2019" / "smith2019.osim"
-GEOM = ROOT / "models" / "smith2019" / "Geometry"
-
-
-def _rz(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
-def _rx(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+OSIM = default_osim_path()
+GEOM = default_geometry_dir()
 
 
 def main(argv=None):
@@ -45,7 +35,7 @@ def main(argv=None):
         print(f"  {s.name:18s} body {s.body:20s} faces {s.mesh.n_faces:6d}  vertices {len(s.mesh.vertices):6d}")
 
     # default poses (casting body in target body frame)
-    R_tf, t_tf = _rz(0.0) @ _rx(-0.017453292519943295), np.array([0.002, -0.003, 0.0])   # tibia in femur
+    R_tf, t_tf = zxy_matrix(0.0, -0.017453292519943295, 0.0), np.array([0.002, -0.003, 0.0])   # tibia in femur
     poses = {
         "tf_contact": (R_tf, t_tf, np.array([0, 1.0, 0])),                 # press tibia up
         "pf_contact": (np.eye(3), np.array([0.053, 0.005, 0.004]), np.array([-1.0, 0, 0])),  # patella back

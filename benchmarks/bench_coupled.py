@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
 
 from kneefmu_orchestrator.cli import load_inputs, parse_pct, select_instants
 from kneefmu_orchestrator.master import (DEFAULT_FORCE_TOLERANCE, KNEE_FMU_NAME, MS_FMU_NAME, CoupledMaster,

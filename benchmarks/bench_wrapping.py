@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import time
 import xml.etree.ElementTree as ET
-from pathlib import Path
 
 import numpy as np
 
 from kneefmu.wrapping import parse_wrap_objects, wrap_segment
+from kneefmu.resources import default_osim_path
 
-OSIM = Path(__file__).resolve().parents[1] / "models" / "smith2019" / "smith2019.osim"
+OSIM = default_osim_path()
 
 
 def _timeit(fn, n):

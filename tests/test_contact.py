@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,11 +9,13 @@ import pytest
 from kneefmu.contact import (ContactPair, ContactPairSpec, ContactSurface, foundation_modulus, load_contact_pairs,
                              load_contact_surfaces, pressure_law)
 from kneefmu.errors import InputError
+from kneefmu.knee_model import zxy_matrix
 from kneefmu.mesh import TriMesh
+from kneefmu.resources import default_geometry_dir, default_osim_path
+from kneefmu.transforms import rotation_vector_to_matrix
 
-ROOT = Path(__file__).resolve().parents[1]
-OSIM = ROOT / "models" / "smith2019" / "smith2019.osim"
-GEOM = ROOT / "models" / "smith2019" / "Geometry"
+OSIM = default_osim_path()
+GEOM = default_geometry_dir()
 
 
 # ------------------------------------------------------------------------------------------------ synthetic meshes
@@ -68,16 +69,6 @@ def make_pair(casting_mesh, target_mesh, *, hC=0.002, hT=0.003, law="linear", lu
     return ContactPair(spec, cast, targ)
 
 
-def rotvec(w):
-    w = np.asarray(w, float)
-    th = np.linalg.norm(w)
-    if th < 1e-300:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
-
-
 def fd_jacobian(pair, R, t, h_rot=1e-5, h_tr=1e-7):
     """Central differences of [F; M] w.r.t. q = [dtheta; dt] with R' = exp(dtheta) R, t' = exp(dtheta) t + dt."""
     J = np.zeros((6, 6))
@@ -87,7 +78,7 @@ def fd_jacobian(pair, R, t, h_rot=1e-5, h_tr=1e-7):
         e[k] = h
         w = []
         for s in (1, -1):
-            Q = rotvec(s * e[:3])
+            Q = rotation_vector_to_matrix(s * e[:3])
             w.append(pair.evaluate(Q @ R, Q @ t + s * e[3:]).wrench_on_casting)
         J[:, k] = (w[0] - w[1]) / (2 * h)
     return J
@@ -217,7 +208,7 @@ def test_sphere_on_plane_closed_form(sphere_pair):
 def test_sphere_mirror_symmetry(sphere_pair):
     Rs, pair = sphere_pair
     S = np.diag([-1.0, 1.0, 1.0])
-    R = rotvec([0.02, 0.05, 0.1])
+    R = rotation_vector_to_matrix([0.02, 0.05, 0.1])
     t = np.array([0.0015, -0.0007, Rs - 0.0007])
     r1 = pair.evaluate(R, t, jacobian=True)
     r2 = pair.evaluate(S @ R @ S, S @ t, jacobian=True)     # mirror image: the sphere cap mesh is x-symmetric
@@ -234,7 +225,7 @@ def test_jacobian_vs_finite_differences_sphere(law, lumped, variable):
     cap = sphere_cap_mesh(Rs, 0.3, 30, 80)
     plane = plane_mesh(0.012, 30, up=True)
     pair = make_pair(cap, plane, law=law, lumped=lumped, variable_target=variable)
-    R = rotvec([0.03, -0.04, 0.2])
+    R = rotation_vector_to_matrix([0.03, -0.04, 0.2])
     t = np.array([0.001, 0.0005, Rs - 0.001])
     r = pair.evaluate(R, t, jacobian=True)
     J = fd_jacobian(pair, R, t)
@@ -247,18 +238,7 @@ def test_jacobian_vs_finite_differences_sphere(law, lumped, variable):
 def _knee_pose(flex=0.0, add=-0.017453292519943295, rot=0.0, tx=0.002, ty=-0.003, tz=0.0):
     """Tibia (child) pose in the femur (parent) frame of the .osim knee_r CustomJoint (private test helper):
     body-fixed Z(-flex) X(add) Y(rot), translation (tx, ty, tz) in the parent frame."""
-    def rz(a):
-        c, s = np.cos(a), np.sin(a)
-        return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-    def rx(a):
-        c, s = np.cos(a), np.sin(a)
-        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-    def ry(a):
-        c, s = np.cos(a), np.sin(a)
-        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-    return rz(-flex) @ rx(add) @ ry(rot), np.array([tx, ty, tz])
+    return zxy_matrix(-flex, add, rot), np.array([tx, ty, tz])
 
 
 @pytest.fixture(scope="module")
@@ -341,7 +321,7 @@ def _rim_pair(law="linear", lumped=True, variable=False):
 
 
 def _rim_pose(sx, tilt=0.02):
-    return rotvec([tilt, 0.5 * tilt, 0.3]), np.array([sx, 0.0007, 0.0006])
+    return rotation_vector_to_matrix([tilt, 0.5 * tilt, 0.3]), np.array([sx, 0.0007, 0.0006])
 
 
 def test_rim_force_continuous(monkeypatch):

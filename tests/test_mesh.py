@@ -11,10 +11,10 @@ import pytest
 from kneefmu.contact import load_contact_surfaces
 from kneefmu.errors import InputError
 from kneefmu.mesh import RayGrid, TriMesh, read_stl, write_stl
+from kneefmu.resources import default_geometry_dir, default_osim_path
 
-ROOT = Path(__file__).resolve().parents[1]
-OSIM = ROOT / "models" / "smith2019" / "smith2019.osim"
-GEOM = ROOT / "models" / "smith2019" / "Geometry"
+OSIM = default_osim_path()
+GEOM = default_geometry_dir()
 
 TET_V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float) * 0.01
 TET_F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])  # outward CCW

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,8 +11,9 @@ from kneefmu.errors import InputError
 from kneefmu.muscle_mechanics import (PassiveForceLength, PassiveForceModel, fiber_kinematics_rigid_tendon,
                                       passive_tendon_force, passive_tendon_force_derivative)
 from kneefmu.osim import MuscleDef, OffsetFrame, PathDef, load_osim
+from kneefmu.resources import default_osim_path
 
-MODEL = Path(__file__).resolve().parents[1] / "models" / "smith2019" / "smith2019.osim"
+MODEL = default_osim_path()
 
 CURVES = {
     "default": dict(),

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,8 +12,9 @@ from scipy.optimize import minimize
 from kneefmu.errors import InputError
 from kneefmu.transforms import rotation_xyz_body
 from kneefmu.wrapping import WrapCylinder, WrapEllipsoid, parse_wrap_objects, wrap_segment
+from kneefmu.resources import default_osim_path
 
-OSIM = Path(__file__).resolve().parents[1] / "models" / "smith2019" / "smith2019.osim"
+OSIM = default_osim_path()
 
 
 def total(res, p, s):

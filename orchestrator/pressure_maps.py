@@ -60,10 +60,9 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from kneefmu.contact import load_contact_pairs
-from kneefmu.errors import InputError, ModelError
+from kneefmu.contact import PAIR_KEYS, TF_PAIR, TF_SPLIT, load_contact_meshes, load_contact_pairs
+from kneefmu.errors import InputError
 from kneefmu.mesh import TriMesh
-from kneefmu.transforms import rotation_xyz_body
 from kneefmu.osim import read_osim_root
 from kneefmu.resources import default_geometry_dir, default_osim_path
 
@@ -103,40 +102,13 @@ class SurfaceMesh:
     mesh: TriMesh
 
 
-def _floats3(text: str | None, default: str, what: str) -> np.ndarray:
-    s = (text or "").strip() or default
-    try:
-        v = np.array([float(x) for x in s.split()])
-    except ValueError:
-        raise ModelError(f"{what}: cannot parse '{s}' as numbers") from None
-    if v.shape != (3,):
-        raise ModelError(f"{what}: expected 3 numbers, got '{s}'")
-    return v
-
-
 def load_surface_meshes(osim_path: str | Path | None = None, geometry_dir: str | Path | None = None
                         ) -> dict[str, SurfaceMesh]:
     """Meshes of every ``Smith2018ContactMesh`` of the .osim (default: the shipped smith2019 model), placed in their
-    body frame with the mesh's location / orientation (body-fixed XYZ) / scale_factors, as
-    :func:`kneefmu.contact.load_contact_surfaces` does, but without the variable-thickness ray casting (fast)."""
+    body frame (:func:`kneefmu.contact.load_contact_meshes`: no variable-thickness ray casting, fast)."""
     root = read_osim_root(osim_path or default_osim_path())
     gdir = Path(geometry_dir) if geometry_dir is not None else default_geometry_dir()
-    out: dict[str, SurfaceMesh] = {}
-    for el in root.iter("Smith2018ContactMesh"):
-        name = el.get("name", "")
-        frame = (el.findtext("socket_frame") or "").strip()
-        parts = [p for p in frame.split("/") if p]
-        if len(parts) != 2 or parts[0] != "bodyset":
-            raise ModelError(f"{name}: socket_frame '{frame}' is not a body (/bodyset/<name>)")
-        fname = (el.findtext("mesh_file") or "").strip()
-        path = gdir / fname
-        if not fname or not path.is_file():
-            raise ModelError(f"{name}: mesh file not found: {path}")
-        R = rotation_xyz_body(_floats3(el.findtext("orientation"), "0 0 0", f"{name}/orientation"))
-        loc = _floats3(el.findtext("location"), "0 0 0", f"{name}/location")
-        scale = _floats3(el.findtext("scale_factors"), "1 1 1", f"{name}/scale_factors")
-        out[name] = SurfaceMesh(name, parts[1], TriMesh.from_stl(path).transformed(R, loc, scale))
-    return out
+    return {name: SurfaceMesh(name, body, mesh) for name, (body, mesh) in load_contact_meshes(root, gdir).items()}
 
 
 def pressure_key_surfaces(osim_path: str | Path | None = None) -> dict[str, str]:
@@ -145,10 +117,9 @@ def pressure_key_surfaces(osim_path: str | Path | None = None) -> dict[str, str]
     pairs = {p.name: p.casting for p in load_contact_pairs(root)}
     out = {}
     for name, casting in pairs.items():
-        key = {"tf_contact": "tf", "pf_contact": "pf"}.get(name, name)
-        out[key] = casting
-        if name == "tf_contact":
-            out["tf_medial"] = out["tf_lateral"] = casting
+        out[PAIR_KEYS.get(name, name)] = casting
+        if name == TF_PAIR:
+            out.update(dict.fromkeys(TF_SPLIT, casting))
     return out
 
 

@@ -214,6 +214,13 @@ class _RimSegments:
         return w, gw
 
 
+#: results key of a contact pair (its .osim name otherwise); the tibiofemoral pair is also split into TF_SPLIT
+#: (medial: casting-triangle z < 0 in the tibia frame, lateral: z >= 0)
+PAIR_KEYS = {"tf_contact": "tf", "pf_contact": "pf"}
+TF_PAIR = "tf_contact"
+TF_SPLIT = ("tf_medial", "tf_lateral")
+
+
 def _root(osim) -> ET.Element:
     if isinstance(osim, ET.Element):
         return osim
@@ -255,25 +262,38 @@ def _body_of(path: str, owner: str) -> str:
     raise ModelError(f"{owner}: socket_frame '{path}' is not a body (/bodyset/<name>); offset frames are not supported")
 
 
-def load_contact_surfaces(osim_root, geometry_dir: str | Path) -> dict[str, ContactSurface]:
-    """Read every ``Smith2018ContactMesh`` of an .osim (root element, ElementTree or path) into body-frame surfaces."""
-    root = _root(osim_root)
+def _contact_mesh_elements(osim_root, geometry_dir: str | Path):
+    """Per ``Smith2018ContactMesh`` of an .osim: (element, name, body, load), ``load(file name)`` reading a mesh of
+    the geometry folder placed in the body frame with the element's location / orientation (body-fixed XYZ) /
+    scale_factors."""
     geometry_dir = Path(geometry_dir)
-    out: dict[str, ContactSurface] = {}
-    for el in root.iter("Smith2018ContactMesh"):
+    for el in _root(osim_root).iter("Smith2018ContactMesh"):
         name = el.get("name")
         body = _body_of(_text(el, "socket_frame", owner=name), name)
         loc = _floats(_text(el, "location", "0 0 0"), 3, f"{name}/location")
         ori = _floats(_text(el, "orientation", "0 0 0"), 3, f"{name}/orientation")
         scale = _floats(_text(el, "scale_factors", "1 1 1"), 3, f"{name}/scale_factors")
-        R = rotation_xyz_body(ori)
 
-        def load(fname: str) -> TriMesh:
+        def load(fname: str, name=name, R=rotation_xyz_body(ori), loc=loc, scale=scale) -> TriMesh:
             path = geometry_dir / fname
             if not path.is_file():
                 raise ModelError(f"{name}: mesh file not found: {path}")
             return TriMesh.from_stl(path).transformed(R, loc, scale)
 
+        yield el, name, body, load
+
+
+def load_contact_meshes(osim_root, geometry_dir: str | Path) -> dict[str, tuple[str, TriMesh]]:
+    """Name -> (body, mesh in the body frame) of every ``Smith2018ContactMesh``, without thickness or material (fast:
+    no variable-thickness ray casting)."""
+    return {name: (body, load(_text(el, "mesh_file", owner=name)))
+            for el, name, body, load in _contact_mesh_elements(osim_root, geometry_dir)}
+
+
+def load_contact_surfaces(osim_root, geometry_dir: str | Path) -> dict[str, ContactSurface]:
+    """Read every ``Smith2018ContactMesh`` of an .osim (root element, ElementTree or path) into body-frame surfaces."""
+    out: dict[str, ContactSurface] = {}
+    for el, name, body, load in _contact_mesh_elements(osim_root, geometry_dir):
         mesh = load(_text(el, "mesh_file", owner=name))
         E = float(_text(el, "elastic_modulus", "1000000.0"))
         nu = float(_text(el, "poissons_ratio", "0.5"))

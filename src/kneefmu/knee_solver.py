@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .contact import PAIR_KEYS, TF_PAIR, TF_SPLIT
 from .errors import ConvergenceError, InputError
 from .knee_model import DOF_LABELS, Assembly, KneeLoads, KneeModel, KneeState
 from .ligaments import group_forces
@@ -454,12 +455,11 @@ def build_solution(model: KneeModel, s: KneeState, a: Assembly, loads: KneeLoads
         res = a.contact[pair.name]
         XC, XT = poses[pair.casting.body], poses[pair.target.body]
         allm = np.ones(pair.casting.mesh.n_faces, dtype=bool)
-        if pair.name == "tf_contact":
+        if pair.name == TF_PAIR:
             z = pair.casting.mesh.centroids[:, 2]
-            contact["tf_medial"] = _summary(pair.name, res, pair, z < 0, XT, XC)
-            contact["tf_lateral"] = _summary(pair.name, res, pair, z >= 0, XT, XC)
-        key = {"tf_contact": "tf", "pf_contact": "pf"}.get(pair.name, pair.name)
-        contact[key] = _summary(pair.name, res, pair, allm, XT, XC)
+            contact[TF_SPLIT[0]] = _summary(pair.name, res, pair, z < 0, XT, XC)
+            contact[TF_SPLIT[1]] = _summary(pair.name, res, pair, z >= 0, XT, XC)
+        contact[PAIR_KEYS.get(pair.name, pair.name)] = _summary(pair.name, res, pair, allm, XT, XC)
     fb = {n: float(f) for n, f in zip(model.ligament_names, a.ligament_forces)}
     strains = {n: float(L / L0 - 1.0) for n, L, L0 in zip(model.ligament_names, a.ligament_lengths, model._L0)}
     fmax = max(float(np.linalg.norm(a.residual[f0:f1])) for _, (f0, f1), _ in _BODIES)

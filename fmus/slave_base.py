@@ -128,7 +128,8 @@ class KneefmuSlave(Fmi2Slave):
         return var
 
     @staticmethod
-    def _defaults(type_: str, causality: str, variability: str | None, initial: str | None):
+    def _variability(type_: str, causality: str, variability: str | None) -> str:
+        """The variability to declare: the given one, else fixed for parameters, continuous / discrete otherwise."""
         if variability is None:
             if causality in ("parameter", "calculatedParameter"):
                 variability = "fixed"
@@ -136,14 +137,14 @@ class KneefmuSlave(Fmi2Slave):
                 variability = "continuous" if type_ == "Real" else "discrete"
         if type_ != "Real" and variability == "continuous":
             raise ValueError(f"{type_} variables cannot be continuous (use discrete)")
-        return variability, initial
+        return variability
 
     def _add(self, cls, type_: str, name: str, *, causality: str, description: str, start, variability, initial,
              unit=None, min=None, max=None, nominal=None, allow_nonfinite=False, depends_on=None,
              getter=None, setter=None, default=None) -> ScalarVariable:
         if not description:
             raise ValueError(f"variable '{name}' needs a description")
-        variability, initial = self._defaults(type_, causality, variability, initial)
+        variability = self._variability(type_, causality, variability)
         needs_start = causality in ("input", "parameter") or variability == "constant" or initial in ("exact", "approx")
         if needs_start and start is None and getter is None:
             raise ValueError(f"variable '{name}' (causality={causality}) needs a start value")
@@ -214,9 +215,8 @@ class KneefmuSlave(Fmi2Slave):
         name is appended) or one per element. Other keyword arguments as in :meth:`add_real`.
         """
         n = len(names)
-        if not hasattr(self, attr) or getattr(self, attr) is None:
-            init = np.zeros(n) if start is None else np.broadcast_to(np.asarray(start, float), (n,)).copy()
-            setattr(self, attr, np.array(init, dtype=float))
+        if getattr(self, attr, None) is None:
+            setattr(self, attr, np.zeros(n))
         arr = getattr(self, attr)
         if not isinstance(arr, np.ndarray) or arr.shape != (n,):
             raise ValueError(f"self.{attr} must be a float array of shape ({n},), got {getattr(arr, 'shape', None)}")
@@ -244,11 +244,6 @@ class KneefmuSlave(Fmi2Slave):
         for a in attrs:
             if a not in self._internal_state_attrs:
                 self._internal_state_attrs.append(a)
-
-    @property
-    def variable_meta(self) -> dict[str, VariableMeta]:
-        """Metadata of every registered variable, by name."""
-        return dict(self._meta)
 
     # ------------------------------------------------------------------------------------------------ logging
     def log_info(self, msg: str) -> None:

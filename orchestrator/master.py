@@ -531,18 +531,10 @@ class CoupledMaster:
             else:
                 res.reason = self._not_converged(res)
         finally:
-            self.ms.free_state(ms_state)
-            self.knee.free_state(knee_state)
-            self._finish(res, U_hist, dF_hist, Fin_hist, Fout_hist, clock)
-        if res.converged:
-            self.previous_demand = m
-            self.previous_knee_out = kout
-            self.previous_forces = res.forces(self.knee_muscles)
-            res.pressure_maps = self._read_pressure_maps(t_end)
-        else:
-            self.previous_demand = None
-            self.previous_knee_out = None
-            self.previous_forces = None
+            self._finish(res, (ms_state, knee_state), U_hist, dF_hist, Fin_hist, Fout_hist, clock)
+        self._warm_start_next(res, t_end)
+        self.previous_demand = m if res.converged else None
+        self.previous_knee_out = kout if res.converged else None
         return res
 
     def _next_demand(self, m: np.ndarray, m_tilde: np.ndarray) -> np.ndarray:
@@ -587,7 +579,10 @@ class CoupledMaster:
         self.accelerator.new_instant()
         return res, instant_time(j) + 1.0, clock, self.ms.save_state(), self.knee.save_state()
 
-    def _finish(self, res, U_hist, dF_hist, Fin_hist, Fout_hist, clock) -> None:
+    def _finish(self, res, states, U_hist, dF_hist, Fin_hist, Fout_hist, clock) -> None:
+        """End of instant ``res``: free the saved (MS, knee) states, store the histories and timings."""
+        self.ms.free_state(states[0])
+        self.knee.free_state(states[1])
         wall0, knee_t0, ms_t0 = clock
         res.U_history = np.array(U_hist).reshape(-1, 3)
         res.force_change_history = np.array(dF_hist)
@@ -645,15 +640,16 @@ class CoupledMaster:
             else:
                 res.reason = self._not_converged(res)
         finally:
-            self.ms.free_state(ms_state)
-            self.knee.free_state(knee_state)
-            self._finish(res, U_hist, dF_hist, Fin_hist, Fout_hist, clock)
-        if res.converged:
-            self.previous_forces = res.forces(self.knee_muscles)
-            res.pressure_maps = self._read_pressure_maps(t_end)
-        else:
-            self.previous_forces = None
+            self._finish(res, (ms_state, knee_state), U_hist, dF_hist, Fin_hist, Fout_hist, clock)
+        self._warm_start_next(res, t_end)
         return res
+
+    def _warm_start_next(self, res: InstantResult, t_end: float) -> None:
+        """After instant ``res``: its converged forces start the next instant (none after a failure); read the
+        pressure maps of a converged instant."""
+        self.previous_forces = res.forces(self.knee_muscles) if res.converged else None
+        if res.converged:
+            res.pressure_maps = self._read_pressure_maps(t_end)
 
     def _read_pressure_maps(self, t_end: float) -> dict[str, np.ndarray] | None:
         """Per-triangle pressure maps (Pa) the knee FMU wrote for its last step ending at ``t_end``."""

@@ -1,11 +1,15 @@
 """Knee solves per instant for each interface-acceleration method of the coupled master.
 
     python benchmarks/bench_coupled.py [--pct 20:60:10] [--fmu-dir build/fmus] [--knee-fmu FILE.fmu]
-                                       [--methods fixed-point,relaxation,aitken,iqn-ils] [--activity level-walking]
+                                       [--methods fixed-point,relaxation,aitken,iqn-ils,iqn-ils+fallbacks]
+                                       [--activity level-walking]
 
 Runs the same instants with each method (fresh FMUs per method) and prints knee solves per instant, failures and
-wall time. The method with the fewest total knee solves over converged instants should be the CLI default
-(IQN-ILS only if it beats Aitken). With the real knee FMU, a first instant starts cold: expect minutes per method.
+wall time. A method alone runs without retries (``fallbacks=()``), so that the methods are compared as they are;
+``<method>+fallbacks`` is that method with the CLI's default retries of a failed instant (``*`` marks an instant that
+converged on a retry; its count includes the failed attempts). The method with the fewest total knee solves over
+converged instants should be the CLI default (IQN-ILS only if it beats Aitken). With the real knee FMU, a first
+instant starts cold: expect minutes per method.
 """
 
 from __future__ import annotations
@@ -15,8 +19,8 @@ import time
 
 
 from kneefmu_orchestrator.cli import load_inputs, parse_pct, select_instants
-from kneefmu_orchestrator.master import (DEFAULT_FORCE_TOLERANCE, KNEE_FMU_NAME, MS_FMU_NAME, CoupledMaster,
-                                         MasterOptions, ensure_fmus)
+from kneefmu_orchestrator.master import (DEFAULT_FALLBACKS, DEFAULT_FORCE_TOLERANCE, KNEE_FMU_NAME, MS_FMU_NAME,
+                                         CoupledMaster, MasterOptions, ensure_fmus)
 
 SETTINGS = {"fixed-point": {}, "relaxation": {"omega": 0.5}, "aitken": {"omega0": 0.5},
             "iqn-ils": {"omega0": 0.5}, "iqn-ils-reuse": {"omega0": 0.5, "reuse": 2}}
@@ -31,7 +35,7 @@ def main(argv=None) -> int:
     p.add_argument("--ms-fmu")
     p.add_argument("--tolerance", type=float, default=0.8)
     p.add_argument("--force-tolerance", type=float, default=DEFAULT_FORCE_TOLERANCE)
-    p.add_argument("--methods", default="fixed-point,relaxation,aitken,iqn-ils,iqn-ils-reuse")
+    p.add_argument("--methods", default="fixed-point,relaxation,aitken,iqn-ils,iqn-ils+fallbacks")
     p.add_argument("--interface", default="moments", choices=["moments", "forces"])
     a = p.parse_args(argv)
     inputs, _ = load_inputs(a.activity, None, None)
@@ -42,20 +46,23 @@ def main(argv=None) -> int:
     fmus.setdefault(KNEE_FMU_NAME, a.knee_fmu)
     print(f"instants (% stance): {', '.join(f'{x:g}' for x in inp.pct)}; tolerances {a.tolerance} N·m, "
           f"{a.force_tolerance} N; knee FMU {fmus[KNEE_FMU_NAME]}")
-    print(f"{'method':15s} {'knee solves per instant':40s} {'total':>6s} {'failed':>6s} {'wall s':>8s}")
+    print(f"{'method':18s} {'knee solves per instant':40s} {'total':>6s} {'failed':>6s} {'wall s':>8s}")
     for name in a.methods.split(","):
-        method = "iqn-ils" if name.startswith("iqn-ils") else name
-        o = MasterOptions(interface=a.interface, method=method, method_settings=SETTINGS[name], moment_tolerance=a.tolerance,
-                          force_tolerance=a.force_tolerance)
+        base, plus, _ = name.partition("+fallbacks")
+        method = "iqn-ils" if base.startswith("iqn-ils") else base
+        o = MasterOptions(interface=a.interface, method=method, method_settings=SETTINGS[base],
+                          moment_tolerance=a.tolerance, force_tolerance=a.force_tolerance,
+                          fallbacks=DEFAULT_FALLBACKS if plus else ())
         t0 = time.perf_counter()
         with CoupledMaster(fmus[MS_FMU_NAME], fmus[KNEE_FMU_NAME], inp, o) as m:
             res = m.run(range(inp.n))
         wall = time.perf_counter() - t0
-        its = [r.iterations if r.converged else f"({r.iterations})" for r in res]
+        its = [(f"{r.iterations}*" if r.failed_attempts else str(r.iterations)) if r.converged
+               else f"({r.iterations})" for r in res]
         total = sum(r.iterations for r in res if r.converged)
-        print(f"{name:15s} {' '.join(map(str, its)):40s} {total:6d} {sum(not r.converged for r in res):6d} "
+        print(f"{name:18s} {' '.join(its):40s} {total:6d} {sum(not r.converged for r in res):6d} "
               f"{wall:8.1f}", flush=True)
-    print("(n) = failed instant after n knee solves")
+    print("(n) = failed instant after n knee solves; n* = converged on a retry (n counts every attempt)")
     return 0
 
 

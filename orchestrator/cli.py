@@ -19,7 +19,8 @@ from kneefmu.resources import gait_input_path
 from kneefmu.stance_inputs import (ANGLES, DEFAULT_MASS_KG, GRAVITY, GRF, MOMENTS, StanceInputs, load_stance_csv,
                                    resample, scale_to_mass)
 
-from .master import DEFAULT_ANKLE_RESERVE, DEFAULT_FORCE_TOLERANCE, DEFAULT_METHOD
+from .acceleration import METHODS
+from .master import DEFAULT_ANKLE_RESERVE, DEFAULT_FALLBACKS, DEFAULT_FORCE_TOLERANCE, DEFAULT_METHOD
 
 ACTIVITIES = {"level-walking": "level_walking", "stair-ascent": "stair_ascent"}
 
@@ -98,6 +99,8 @@ class Progress:
             line = (f"instant {r.index + 1}/{self.total} ({r.pct:g} %): {r.status} after {r.iterations} knee "
                     f"solves, max|U| {r.residual_moment:.3g} N·m, max|dF| {r.residual_force:.3g} N, "
                     f"{r.timings.get('wall', float('nan')):.2f} s")
+            if r.converged and r.failed_attempts:
+                line += f" with {r.strategy} (retry)"
             if r.reason:
                 line += f" -- {r.reason}"
             print(line, flush=True)
@@ -125,7 +128,7 @@ def cmd_run(args) -> int:
                             stop_on_failure=args.stop_on_failure, interface=args.interface,
                             contact_law=None if args.contact_law is None else {"osim": 0, "linear": 1, "nonlinear": 2}[
                                 args.contact_law], ankle_reserve=args.ankle_reserve,
-                            free_rotations=args.free_rotations)
+                            free_rotations=args.free_rotations, fallbacks=parse_fallbacks(args.fallbacks))
     options.validate()
     out = Path(args.out) if args.out else Path("results") / f"{ACTIVITIES[args.activity]}_{args.method}.h5"
     fmus = {}
@@ -213,10 +216,19 @@ def summary_text(out, results, status, n_total, wall, body_mass) -> str:
     if peaks:
         top = sorted(peaks.items(), key=lambda kv: -kv[1])[:6]
         lines.append("  peaks: " + ", ".join(f"{k} {v / bw:.2f} BW" for k, v in top))
+    retried = [r for r in results if r.converged and r.failed_attempts]
+    if retried:
+        lines.append(f"  converged on a retry: " + ", ".join(f"{r.pct:g} % ({r.strategy})" for r in retried))
     for r in results:
         if not r.converged:
             lines.append(f"  failed {r.pct:g} %: {r.reason}")
     return "\n".join(lines)
+
+
+def parse_fallbacks(text: str) -> tuple[str, ...]:
+    """``--fallbacks``: comma list of retry strategies, or 'none'."""
+    text = text.strip()
+    return () if text in ("", "none") else tuple(t.strip() for t in text.split(",") if t.strip())
 
 
 def cmd_report(args) -> int:
@@ -326,7 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "comma list (default 0:100:5 = 21 instants)")
     r.add_argument("--body-mass", type=float, metavar="KG", help="scale the inputs to this body mass (normalised "
                    f"inputs: default {DEFAULT_MASS_KG} kg; SI inputs: rescaled from their own mass)")
-    r.add_argument("--method", default=DEFAULT_METHOD, choices=["iqn-ils", "aitken", "relaxation", "fixed-point"],
+    r.add_argument("--method", default=DEFAULT_METHOD, choices=list(METHODS),
                    help=f"interface acceleration (on the interface chosen by --interface; default {DEFAULT_METHOD}, see "
                         "benchmarks/bench_coupled.py)")
     r.add_argument("--interface", default="moments", choices=["moments", "forces"],
@@ -351,6 +363,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="let the knee unit solve knee ab/adduction and rotation (zero unbalanced moments; the input "
                         "values are starting points) instead of prescribing them; flexion stays prescribed and the "
                         "MS unit's knee_add/knee_rot equations are released (the joint carries those moments)")
+    r.add_argument("--fallbacks", default=",".join(DEFAULT_FALLBACKS), metavar="LIST",
+                   help="retries of an instant that fails with --method, in order, each from the instant's start: an "
+                        f"acceleration method ({', '.join(METHODS)}) or free-rotations (--free-rotations for that "
+                        f"instant only); 'none' = no retry (default {','.join(DEFAULT_FALLBACKS)})")
     r.add_argument("--contact-law", choices=["osim", "linear", "nonlinear"],
                    help="knee contact law: osim (as the .osim says), linear, nonlinear (default: the FMU's)")
     r.add_argument("--out", metavar="FILE.h5", help="results file (default results/<activity>_<method>.h5)")

@@ -57,7 +57,7 @@ from kneefmu.errors import InputError, ModelError
 from kneefmu_fmus.host import close_log, open_log, process_callbacks
 from kneefmu.stance_inputs import ANGLES, PELVIS, StanceInputs
 
-from .acceleration import Accelerator, make_accelerator
+from .acceleration import METHODS, Accelerator, make_accelerator
 
 __all__ = ["MS_DOFS", "HIP_DOFS", "KNEE_DOFS", "ANKLE_DOFS", "MS_FMU_NAME", "KNEE_FMU_NAME", "FmuInstance",
            "MasterOptions", "InstantResult", "CoupledMaster", "ensure_fmus", "instant_time"]
@@ -69,10 +69,17 @@ MS_DOFS = HIP_DOFS + KNEE_DOFS + ANKLE_DOFS
 MS_FMU_NAME = "MusculoskeletalOptimizer"
 KNEE_FMU_NAME = "KneeModel"
 INTERFACES = ("moments", "forces")
+DIVERGENCE_FACTOR = 10.0  # an attempt stops when max|U| exceeds this x its smallest value in the attempt
+STALL_SOLVES = 10  # an attempt stops when its convergence measure has not reached a new low in this many knee solves
 MAX_BACKTRACKS = 4  # per instant: halvings of an MS demand the muscles cannot balance (moment interface)
 DEFAULT_METHOD = "iqn-ils"  # on the moment interface: no failed instant and the least wall time (bench_coupled.py)
 DEFAULT_FORCE_TOLERANCE = 10.0  # N (1.6 % BW at 61.9 kg); the MS moment band of 0.1 N·m alone leaves ~10 N of play
 DEFAULT_ANKLE_RESERVE = 15.0  # N·m; see docs/method.md (the 34 muscles have no ankle dorsiflexor)
+FREE_ROTATIONS = "free-rotations"  # retry strategy: the knee unit solves ab/adduction and rotation
+#: retries of an instant that failed with the main method: constant relaxation (slow but steady where the
+#: quasi-Newton model is misled by the optimiser's active-set changes), then free secondary rotations (for
+#: prescribed ab/adduction and rotation that the muscles cannot balance); see docs/method.md
+DEFAULT_FALLBACKS = ("relaxation", FREE_ROTATIONS)
 SLAVE_SCRIPTS = {MS_FMU_NAME: "kneefmu_ms_slave.py", KNEE_FMU_NAME: "kneefmu_knee_slave.py"}
 FMI_STATUS = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
 
@@ -259,6 +266,7 @@ class MasterOptions:
     sigma_max: float | None = None
     free_rotations: bool = False             #: knee FMU solves knee ab/adduction and rotation (flexion prescribed)
     ankle_reserve: float = DEFAULT_ANKLE_RESERVE  #: N·m capacity of the MS unit's ankle-dorsiflexion reserve (0 = none)
+    fallbacks: tuple[str, ...] = DEFAULT_FALLBACKS  #: retries of a failed instant, in order (methods, free-rotations)
 
     def validate(self) -> None:
         if not (self.moment_tolerance > 0 and np.isfinite(self.moment_tolerance)):
@@ -274,6 +282,11 @@ class MasterOptions:
         make_accelerator(self.method, **self.method_settings)
         if self.interface not in INTERFACES:
             raise InputError(f"interface {self.interface!r}", column="interface", allowed=", ".join(INTERFACES))
+        self.fallbacks = tuple(self.fallbacks)
+        for fb in self.fallbacks:
+            if fb != FREE_ROTATIONS and fb not in METHODS:
+                raise InputError(f"fallback {fb!r}", column="fallbacks",
+                                 allowed=", ".join([*METHODS, FREE_ROTATIONS]))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -287,7 +300,9 @@ class InstantResult:
     pct: float
     status: str                                   #: 'converged' or 'failed'
     reason: str = ""
-    iterations: int = 0                           #: knee solves
+    iterations: int = 0                           #: knee solves (of every attempt)
+    strategy: str = ""                            #: the attempt these results are from (method [+ free-rotations])
+    failed_attempts: list[str] = field(default_factory=list)  #: earlier attempts: "<strategy>: <reason>"
     ms_solves: int = 0
     residual_moment: float = float("nan")         #: max |U| of the last knee solve
     residual_force: float = float("nan")          #: max |F~ - F| of the last iteration
@@ -308,6 +323,33 @@ class InstantResult:
 
     def forces(self, muscles: Sequence[str]) -> np.ndarray:
         return np.array([self.ms_outputs.get(f"F_{m}", np.nan) for m in muscles])
+
+
+class _StallWatch:
+    """Stops an attempt that no longer progresses: its convergence measure ``max(max|U| / moment tolerance,
+    max|dF| / force tolerance)`` (converged at <= 1) has not reached a new low in STALL_SOLVES knee solves, or it
+    diverges: max|U| has grown to more than DIVERGENCE_FACTOR x its smallest value in the attempt."""
+
+    def __init__(self, o: MasterOptions):
+        self.o, self.best, self.best_k, self.best_U = o, np.inf, 0, np.inf
+        self.why = ""
+
+    def stalled(self, k: int, U: float, dF: float) -> bool:
+        score = max(U / self.o.moment_tolerance, dF / self.o.force_tolerance)
+        if score < self.best:
+            self.best, self.best_k = score, k
+        self.best_U = min(self.best_U, U)
+        if U > DIVERGENCE_FACTOR * max(self.best_U, self.o.moment_tolerance):
+            self.why = (f"diverging: max|U| grew to more than {DIVERGENCE_FACTOR:g} x its smallest value "
+                        f"{self.best_U:.3g} N·m")
+        elif k - self.best_k >= STALL_SOLVES:
+            self.why = f"stalled: no progress in {STALL_SOLVES} knee solves"
+        return bool(self.why)
+
+    def reason(self, res: "InstantResult") -> str:
+        return (f"{self.why} ({res.iterations} knee solves): max|U| = {res.residual_moment:.3g} N·m (tolerance "
+                f"{self.o.moment_tolerance:g}), max|dF| = {res.residual_force:.3g} N (tolerance "
+                f"{self.o.force_tolerance:g})")
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -421,6 +463,10 @@ class CoupledMaster:
         self.f_lo = np.maximum(lo_hi[:, 0], 0.0)
         self.f_hi = lo_hi[:, 1]
         self.ms_default_pose = {n: ms.start(n) for n in ms_in if n.startswith("q_")}
+        #: both FMUs can switch to free knee ab/adduction and rotation between instants (tunable parameters)
+        self.can_free_rotations = all(
+            name in f.vars and f.vars[name].variability == "tunable"
+            for f, name in ((knee, "free_secondary_rotations"), (ms, "balance_knee_secondary")))
 
     # --- per-instant inputs ----------------------------------------------------------------------------------
     def _row(self, j: int) -> dict[str, np.ndarray]:
@@ -470,9 +516,77 @@ class CoupledMaster:
 
     # --- one instant -----------------------------------------------------------------------------------------
     def run_instant(self, j: int, pct: float | None = None) -> InstantResult:
-        if self.options.interface == "moments":
-            return self._run_instant_moments(j, pct)
-        return self._run_instant_forces(j, pct)
+        """Instant ``j`` with the main method; when it fails, the same instant again from the same FMU states and
+        warm starts with each of ``options.fallbacks`` in turn until one converges. The result is the last
+        attempt's, with the knee solves and times of all attempts and the reasons of the failed ones."""
+        o = self.options
+        plan = [(o.method, o.free_rotations)]
+        for fb in o.fallbacks:
+            if fb == FREE_ROTATIONS and not self.can_free_rotations:
+                continue
+            step = (o.method, True) if fb == FREE_ROTATIONS else (fb, o.free_rotations)
+            if step not in plan:
+                plan.append(step)
+        if len(plan) == 1:
+            return self._attempt(j, pct, *plan[0])
+        saved = (self.ms.save_state(), self.knee.save_state())
+        warm = (self.previous_demand, self.previous_knee_out, self.previous_forces)
+        failed, solves, times = [], 0, {}
+        try:
+            for n, (method, free) in enumerate(plan):
+                if n:
+                    self.ms.restore_state(saved[0])
+                    self.knee.restore_state(saved[1])
+                    self.previous_demand, self.previous_knee_out, self.previous_forces = warm
+                res = self._attempt(j, pct, method, free)
+                solves += res.iterations
+                for k, v in res.timings.items():
+                    times[k] = times.get(k, 0.0) + v
+                if res.converged:
+                    break
+                failed.append(f"{res.strategy}: {res.reason} [{res.iterations} knee solves, "
+                              f"{res.timings.get('wall', float('nan')):.1f} s]")
+        finally:
+            self.ms.free_state(saved[0])
+            self.knee.free_state(saved[1])
+        res.iterations, res.timings = solves, times
+        res.failed_attempts = failed[:-1] if not res.converged else failed
+        if not res.converged and len(failed) > 1:
+            res.reason = "every strategy failed: " + "; ".join(failed)
+        return res
+
+    def _attempt(self, j: int, pct: float | None, method: str, free: bool) -> InstantResult:
+        """One attempt at instant ``j`` with acceleration ``method``, knee ab/adduction and rotation free or not
+        (FMU parameters, master settings and accelerator switched for the attempt and switched back after)."""
+        o = self.options
+        main = (self.accelerator, o.free_rotations)
+        if method != o.method:
+            self.accelerator = make_accelerator(method, **self._method_settings(method))
+        if free != o.free_rotations:
+            self._set_free_rotations(free)
+        try:
+            res = self._run_instant_moments(j, pct) if o.interface == "moments" else self._run_instant_forces(j, pct)
+        finally:
+            if free != main[1]:
+                self._set_free_rotations(main[1])
+            self.accelerator = main[0]
+        res.strategy = method + (f" + {FREE_ROTATIONS}" if free else "")
+        return res
+
+    def _method_settings(self, method: str) -> dict:
+        """Settings of a fallback method: the main method's omega (relaxation factor or first step), no others."""
+        ms = self.options.method_settings
+        omega = ms.get("omega", ms.get("omega0"))
+        if omega is None:
+            return {}
+        return {"omega": omega} if method == "relaxation" else ({"omega0": omega} if method in ("aitken", "iqn-ils")
+                                                                else {})
+
+    def _set_free_rotations(self, free: bool) -> None:
+        """Knee ab/adduction and rotation solved by the knee FMU (its MS rows released) or prescribed."""
+        self.options.free_rotations = free
+        self.knee.set({"free_secondary_rotations": free})
+        self.ms.set({"balance_knee_secondary": not free})
 
     def _run_instant_moments(self, j: int, pct: float | None = None) -> InstantResult:
         """Iteration on the knee moment demand m (3): MS solve with knee rows m -> forces F -> knee solve -> U, M_mus
@@ -483,6 +597,7 @@ class CoupledMaster:
         res, t_end, clock, ms_state, knee_state = self._begin_instant(j, pct)
         pct = res.pct
         U_hist, dF_hist, Fin_hist, Fout_hist = [], [], [], []
+        stall = _StallWatch(o)
         row = self._row(j)
         m = np.array(row["moments"][3:6], dtype=float) if self.previous_demand is None else self.previous_demand
         kout = self.previous_knee_out
@@ -525,6 +640,9 @@ class CoupledMaster:
                     self.progress(j, pct, k + 1, res.residual_moment, dF)
                 if k >= 1 and res.residual_moment <= o.moment_tolerance and dF <= o.force_tolerance:
                     res.status = "converged"
+                    break
+                if stall.stalled(k, res.residual_moment, dF):
+                    res.reason = stall.reason(res)
                     break
                 F_prev = F
                 m = self._next_demand(m, M_mus + U)
@@ -598,6 +716,7 @@ class CoupledMaster:
         res, t_end, clock, ms_state, knee_state = self._begin_instant(j, pct)
         pct = res.pct
         U_hist, dF_hist, Fin_hist, Fout_hist = [], [], [], []
+        stall = _StallWatch(o)
         try:
             F = self.previous_forces
             if F is None:
@@ -635,6 +754,9 @@ class CoupledMaster:
                     self.progress(j, pct, k + 1, res.residual_moment, dF)
                 if res.residual_moment <= o.moment_tolerance and dF <= o.force_tolerance:
                     res.status = "converged"
+                    break
+                if stall.stalled(k, res.residual_moment, dF):
+                    res.reason = stall.reason(res)
                     break
                 F = np.clip(self.accelerator.update(F, Ft), self.f_lo, self.f_hi)
             else:

@@ -103,6 +103,8 @@ def summary_table(res: Results, q: dict[str, np.ndarray]) -> tuple[list[list[str
     for r in res.instants:
         if r.status != "converged":
             rows.append([f"failed at {r.pct:g} %", r.reason.replace(",", ";"), ""])
+        elif len(r.attrs.get("failed_attempts", ())):
+            rows.append([f"converged on a retry at {r.pct:g} %", str(r.attrs.get("strategy", "")), ""])
     text = "\n".join(f"{a:36s} {b:>10s} {c}" for a, b, c in rows)
     if missing:
         text += "\nnot in the results file (not plotted): " + ", ".join(missing)
@@ -281,8 +283,8 @@ def make_report(results_path: str | Path, out_dir: str | Path, pressure_at: Sequ
     if tol_f:
         a2.axhline(tol_f, color="r", ls="--", lw=0.8, label=f"tolerance {tol_f:g} N")
         a2.legend()
-    a1.set(xlabel="knee solve", ylabel="max |U| (N·m)", title="Unbalanced knee moment")
-    a2.set(xlabel="knee solve", ylabel="max |F~ − F| (N)", title="Muscle-force change")
+    a1.set(xlabel="knee solve (stored attempt)", ylabel="max |U| (N·m)", title="Unbalanced knee moment")
+    a2.set(xlabel="knee solve (stored attempt)", ylabel="max |F~ − F| (N)", title="Muscle-force change")
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(pct.min() if pct.size else 0,
                                                              pct.max() if pct.size else 100))
     fig.colorbar(sm, ax=a2, label="% stance")

@@ -8,7 +8,8 @@ Schema (version 1, see docs/results_schema.md):
 * ``/inputs``: the stance inputs used (``pct``, ``angles`` rad, ``moments`` N·m, ``grf`` N, optional ``cop`` m,
   ``knee_translations`` m, ``free_moment`` N·m, ``time`` s; attributes ``body_mass_kg``, column names);
 * ``/instants/NNN`` (NNN = instant index in the run, 3 digits): attributes ``pct``, ``status`` ('converged' /
-  'failed'), ``reason``, ``iterations`` (knee solves), ``ms_solves``, ``residual_moment`` (N·m), ``residual_force``
+  'failed'), ``reason``, ``strategy``, ``failed_attempts`` (earlier attempts of a retried instant),
+  ``iterations`` (knee solves of all attempts), ``ms_solves``, ``residual_moment`` (N·m), ``residual_force``
   (N), ``tibia_equilibrium_error``, ``time_wall`` / ``time_knee`` / ``time_ms`` (s); datasets ``history/U``
   (iterations x 3, N·m), ``history/force_change`` (N), ``history/F_in``, ``history/F_out`` (iterations x 13, N);
   groups ``ms`` and ``knee`` whose attributes are every final scalar output by name (SI); optional group
@@ -170,6 +171,8 @@ class ResultsFile:
             a["pct"] = float(r.pct)
             a["status"] = r.status
             a["reason"] = r.reason
+            a["strategy"] = getattr(r, "strategy", "")
+            a["failed_attempts"] = np.array(list(getattr(r, "failed_attempts", [])), dtype=h5py.string_dtype())
             a["iterations"] = int(r.iterations)
             a["ms_solves"] = int(r.ms_solves)
             a["residual_moment"] = float(r.residual_moment)

@@ -29,6 +29,12 @@ def test_parse_pct():
             parse_pct(bad)
 
 
+def test_parse_fallbacks():
+    from kneefmu_orchestrator.cli import parse_fallbacks
+    assert parse_fallbacks("none") == () and parse_fallbacks("") == ()
+    assert parse_fallbacks("relaxation, free-rotations") == ("relaxation", "free-rotations")
+
+
 def test_usage_and_bad_input_exit_2(tmp_path, capsys, fmus):
     with pytest.raises(SystemExit) as e:
         main(["run", "jogging"])
@@ -46,6 +52,9 @@ def test_usage_and_bad_input_exit_2(tmp_path, capsys, fmus):
     err = capsys.readouterr().err
     assert str(bad) in err and f"line {k + 1}" in err and "column" in err
     assert main(["run", "level-walking", "--pct", "0:120:5", *fmus]) == 2
+    assert main(["run", "level-walking", "--pct", "40,50", "--fallbacks", "newton", *fmus,
+                 "--out", str(tmp_path / "y.h5")]) == 2
+    assert "fallback 'newton'" in capsys.readouterr().err
     assert main(["inputs", "show", str(tmp_path / "missing.csv")]) == 2
 
 

@@ -112,15 +112,41 @@ def test_infeasible_instant_is_failed_and_run_continues(fmus, walking):
     assert [r.status for r in res] == ["converged", "failed"]
 
 
+def test_failed_attempt_is_retried_from_the_instant_start_with_the_fallback(fmus, walking):
+    """The main method runs out of knee solves; the fallback starts the instant again from the same FMU states
+    (the double's committed count stays one per instant) and converges; the result says so and counts every knee
+    solve."""
+    inp = resample(walking, [30.0, 40.0])
+    tight = dict(moment_tolerance=0.05, force_tolerance=0.05, ms_moment_tolerance=0.01)
+    res, committed = run_double(fmus, inp, method="fixed-point", max_iterations=8, fallbacks=(), **tight)
+    assert [r.status for r in res] == ["failed", "failed"]        # plain fixed point needs 12-13 here
+    res, committed = run_double(fmus, inp, method="fixed-point", max_iterations=8, fallbacks=("iqn-ils",),
+                                **tight)
+    assert [r.status for r in res] == ["converged", "converged"], [r.reason for r in res]
+    assert committed == 2
+    ref, _ = run_double(fmus, inp, method="iqn-ils", max_iterations=8, fallbacks=(), **tight)
+    for r, r0 in zip(res, ref):
+        assert r.strategy == "iqn-ils" and len(r.failed_attempts) == 1
+        assert r.failed_attempts[0].startswith("fixed-point: not converged in 8 knee solves")
+        assert r.iterations == 8 + r0.iterations and r.U_history.shape == (r0.iterations, 3)
+        np.testing.assert_allclose(r.forces(r.knee_muscles), r0.forces(r0.knee_muscles), atol=1e-6)
+    # every strategy failing: one reason naming each attempt
+    res, _ = run_double(fmus, inp, method="fixed-point", max_iterations=2, fallbacks=("relaxation",), **tight)
+    assert res[0].status == "failed" and res[0].reason.startswith("every strategy failed: fixed-point: ")
+    assert "; relaxation: not converged in 2 knee solves" in res[0].reason and res[0].iterations == 4
+    with pytest.raises(Exception, match="fallback"):
+        MasterOptions(fallbacks=("newton",)).validate()
+
+
 def test_knee_discard_and_iteration_limit(fmus, walking):
     inp = resample(walking, [30.0, 40.0])
-    o = MasterOptions(max_iterations=2, moment_tolerance=1e-6, force_tolerance=1e-6)
+    o = MasterOptions(max_iterations=2, moment_tolerance=1e-6, force_tolerance=1e-6, fallbacks=())
     with CoupledMaster(fmus["ms"], fmus["double"], inp, o) as m:
         r = m.run_instant(0)
         assert r.status == "failed" and "not converged in 2 knee solves" in r.reason and r.iterations == 2
     # knee Discard: the FMU says why through last_error
     from kneefmu_orchestrator.master import FmuInstance as FI
-    o = MasterOptions()
+    o = MasterOptions(fallbacks=())
     with CoupledMaster(fmus["ms"], fmus["double"], inp, o) as m:
         m.knee.close()
         m.knee = FI(fmus["double"], "knee2", parameters={"fail_above": 1.0})
@@ -155,3 +181,41 @@ def test_free_rotations_instant_with_the_real_knee(fmus):
     assert np.all(np.abs(np.degrees(rot)) < 15.0)
     # the MS unit balanced the flexion demand, not the ab/adduction one: its knee_add moment is what the muscles make
     assert abs(r.ms_outputs["M_mus_knee_flex_r"] - (r.knee_outputs["M_mus_knee_flex_r"] + U[0])) < 1.0 + 0.8
+
+
+def test_unbalanceable_prescribed_rotations_fall_back_to_free_rotations(fmus, walking):
+    """Walking heel strike: the IK knee ab/adduction is inconsistent with the shipped knee (the muscles cannot make
+    the ~40 N·m it would need), so both prescribed attempts fail as infeasible; the free-rotation retry converges
+    with the knee's own ab/adduction and rotation, and says so."""
+    inp = resample(walking, [0.0, 5.0])
+    with CoupledMaster(fmus["ms"], fmus["knee"], inp, MasterOptions()) as m:
+        r = m.run_instant(0)
+        assert not m.options.free_rotations                       # switched back after the attempt
+        assert m.knee.get_values(["free_secondary_rotations"])["free_secondary_rotations"] == 0
+    assert r.converged, r.reason
+    assert r.strategy == "iqn-ils + free-rotations"
+    assert [a.split(":")[0] for a in r.failed_attempts] == ["iqn-ils", "relaxation"]
+    assert all("knee_add_r" in a or "knee_rot_r" in a for a in r.failed_attempts)
+    U = np.array([r.knee_outputs[f"U_{d}"] for d in ("knee_flex_r", "knee_add_r", "knee_rot_r")])
+    assert abs(U[0]) <= 0.8 and np.all(np.abs(U[1:]) < 0.25)
+    add = r.knee_outputs["q_knee_add_r_eq"]
+    assert abs(np.degrees(add - inp.angles[0, 4])) > 0.5       # the knee moved away from the IK ab/adduction
+
+
+def test_stall_and_divergence_stop_an_attempt():
+    from kneefmu_orchestrator.master import DIVERGENCE_FACTOR, STALL_SOLVES, _StallWatch
+    o = MasterOptions()
+    w = _StallWatch(o)
+    assert not any(w.stalled(k, U, dF) for k, (U, dF) in enumerate([(20.0, 50.0), (9.0, 40.0), (4.0, 30.0),
+                                                                     (2.0, 20.0)]))  # progress: new lows
+    for k in range(4, 4 + STALL_SOLVES - 1):           # no new low of max(U / 0.8, dF / 10) ...
+        assert not w.stalled(k, 3.0, 50.0)
+    assert w.stalled(4 + STALL_SOLVES - 1, 3.0, 50.0)   # ... for STALL_SOLVES knee solves: stalled
+    assert "stalled" in w.why
+    w = _StallWatch(o)
+    assert not w.stalled(0, 1.0, np.inf)
+    assert not w.stalled(1, 0.9 * DIVERGENCE_FACTOR * o.moment_tolerance, 100.0)
+    assert w.stalled(2, 1.01 * DIVERGENCE_FACTOR * 1.0, 100.0) and "diverging" in w.why
+    # growth below 10 x the tolerance is not divergence: small residuals may bounce
+    w = _StallWatch(o)
+    assert not w.stalled(0, 0.1, 100.0) and not w.stalled(1, 5.0, 100.0)

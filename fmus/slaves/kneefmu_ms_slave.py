@@ -81,7 +81,7 @@ class MusculoskeletalOptimizer(KneefmuSlave):
                       max=500.0, description="Body mass (for the outputs in body weights)")
         self.add_real("ankle_dorsiflexion_reserve", causality="parameter", unit="N.m", start=0.0, min=0.0,
                       max=1000.0, description="Capacity of an explicit ankle dorsiflexion reserve actuator (0 = none)")
-        self.add_boolean("balance_knee_secondary", causality="parameter", start=True,
+        self.add_boolean("balance_knee_secondary", causality="parameter", variability="tunable", start=True,
                          description="Impose the knee_add_r and knee_rot_r moment equations (false: released, for a "
                                      "knee unit that solves those rotations at zero unbalanced moment)")
         self.add_boolean("use_deformed_insertions", causality="parameter", variability="tunable", start=False,

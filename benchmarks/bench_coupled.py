@@ -1,14 +1,14 @@
 """Knee solves per instant for each interface-acceleration method of the coupled master.
 
     python benchmarks/bench_coupled.py [--pct 20:60:10] [--fmu-dir build/fmus] [--knee-fmu FILE.fmu]
-                                       [--methods fixed-point,relaxation,aitken,iqn-ils,iqn-ils+fallbacks]
+                                       [--methods fixed-point,relaxation,aitken,iqn-ils,fixed-point+fallbacks]
                                        [--activity level-walking]
 
 Runs the same instants with each method (fresh FMUs per method) and prints knee solves per instant, failures and
 wall time. A method alone runs without retries (``fallbacks=()``), so that the methods are compared as they are;
 ``<method>+fallbacks`` is that method with the CLI's default retries of a failed instant (``*`` marks an instant that
 converged on a retry; its count includes the failed attempts). The method with the fewest total knee solves over
-converged instants should be the CLI default (IQN-ILS only if it beats Aitken). With the real knee FMU, a first
+converged instants should be the CLI default (IQN-ILS only if it beats the others; on the stair ascent it does not). With the real knee FMU, a first
 instant starts cold: expect minutes per method.
 """
 
@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     p.add_argument("--ms-fmu")
     p.add_argument("--tolerance", type=float, default=0.8)
     p.add_argument("--force-tolerance", type=float, default=DEFAULT_FORCE_TOLERANCE)
-    p.add_argument("--methods", default="fixed-point,relaxation,aitken,iqn-ils,iqn-ils+fallbacks")
+    p.add_argument("--methods", default="fixed-point,relaxation,aitken,iqn-ils,fixed-point+fallbacks")
     p.add_argument("--interface", default="moments", choices=["moments", "forces"])
     a = p.parse_args(argv)
     inputs, _ = load_inputs(a.activity, None, None)

@@ -72,7 +72,9 @@ INTERFACES = ("moments", "forces")
 DIVERGENCE_FACTOR = 10.0  # an attempt stops when max|U| exceeds this x its smallest value in the attempt
 STALL_SOLVES = 10  # an attempt stops when its convergence measure has not reached a new low in this many knee solves
 MAX_BACKTRACKS = 4  # per instant: halvings of an MS demand the muscles cannot balance (moment interface)
-DEFAULT_METHOD = "iqn-ils"  # on the moment interface: no failed instant and the least wall time (bench_coupled.py)
+#: plain fixed point on the knee moment demand: it is contractive here, and on the stair ascent it needs fewer knee
+#: solves and less time than Aitken or IQN-ILS, with no failed instant (benchmarks/bench_coupled.py, docs/method.md)
+DEFAULT_METHOD = "fixed-point"
 DEFAULT_FORCE_TOLERANCE = 10.0  # N (1.6 % BW at 61.9 kg); the MS moment band of 0.1 N·m alone leaves ~10 N of play
 DEFAULT_ANKLE_RESERVE = 15.0  # N·m; see docs/method.md (the 34 muscles have no ankle dorsiflexor)
 FREE_ROTATIONS = "free-rotations"  # retry strategy: the knee unit solves ab/adduction and rotation

@@ -10,7 +10,7 @@ import pytest
 
 from kneefmu.resources import gait_input_path
 from kneefmu.stance_inputs import load_stance_csv, resample
-from kneefmu_orchestrator.master import CoupledMaster, FmuInstance, MasterOptions
+from kneefmu_orchestrator.master import DEFAULT_METHOD, CoupledMaster, FmuInstance, MasterOptions
 
 pytestmark = pytest.mark.fmu
 
@@ -193,8 +193,8 @@ def test_unbalanceable_prescribed_rotations_fall_back_to_free_rotations(fmus, wa
         assert not m.options.free_rotations                       # switched back after the attempt
         assert m.knee.get_values(["free_secondary_rotations"])["free_secondary_rotations"] == 0
     assert r.converged, r.reason
-    assert r.strategy == "iqn-ils + free-rotations"
-    assert [a.split(":")[0] for a in r.failed_attempts] == ["iqn-ils", "relaxation"]
+    assert r.strategy == f"{DEFAULT_METHOD} + free-rotations"
+    assert [a.split(":")[0] for a in r.failed_attempts] == [DEFAULT_METHOD, "relaxation"]
     assert all("knee_add_r" in a or "knee_rot_r" in a for a in r.failed_attempts)
     U = np.array([r.knee_outputs[f"U_{d}"] for d in ("knee_flex_r", "knee_add_r", "knee_rot_r")])
     assert abs(U[0]) <= 0.8 and np.all(np.abs(U[1:]) < 0.25)

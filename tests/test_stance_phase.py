@@ -1,0 +1,50 @@
+"""The product's main job end to end: the coupled knee / MS FMUs through a whole stance phase (every 5 %), with the
+default options (fixed point on the knee moment demand, retries of a failed instant). Stair ascent is in the default run (~1 min); level walking
+(~3 min) is opt-in (``-m slow``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kneefmu.resources import gait_input_path
+from kneefmu.stance_inputs import GRAVITY, load_stance_csv, resample, scale_to_mass
+from kneefmu_orchestrator.master import KNEE_DOFS, CoupledMaster, MasterOptions
+
+pytestmark = pytest.mark.fmu
+
+
+def run_stance(ms_fmu, knee_fmu, activity):
+    inp = resample(scale_to_mass(load_stance_csv(gait_input_path(activity))), np.arange(0.0, 100.1, 5.0))
+    with CoupledMaster(ms_fmu, knee_fmu, inp, MasterOptions()) as m:
+        return inp, m.run(range(inp.n))
+
+
+def check_every_instant(inp, res):
+    o = MasterOptions()
+    assert [r.status for r in res] == ["converged"] * inp.n, [(r.pct, r.reason) for r in res if not r.converged]
+    bw = inp.body_mass_kg * GRAVITY
+    for r in res:
+        U = np.array([r.knee_outputs[f"U_{d}"] for d in KNEE_DOFS])
+        assert np.all(np.abs(U) <= o.moment_tolerance) and r.residual_force <= o.force_tolerance
+        assert abs(r.tibia_equilibrium_error) < 1.0                       # N: tibia free-body balance
+        # what the MS unit was asked for (knee flexion) is what the knee says the muscles must make
+        need = r.knee_outputs["M_mus_knee_flex_r"] + U[0]
+        assert abs(r.ms_outputs["M_mus_knee_flex_r"] - need) < 1.0 + o.moment_tolerance
+        # a retried instant keeps the converging attempt's history and counts every attempt's knee solves
+        assert r.strategy and (len(r.U_history) < r.iterations) == bool(r.failed_attempts)
+        tf = r.knee_outputs["tf_med_F"] + r.knee_outputs["tf_lat_F"]
+        assert 0.2 * bw < tf < 12.0 * bw                                  # compressive, bounded
+
+
+def test_stair_ascent_main_job_converges_at_every_instant(ms_fmu, knee_fmu):
+    inp, res = run_stance(ms_fmu, knee_fmu, "stair_ascent")
+    check_every_instant(inp, res)
+    # the stair knee rotations are the model's loaded equilibrium: no instant needs the free-rotation retry
+    assert not [r.pct for r in res if "free-rotations" in r.strategy]
+
+
+@pytest.mark.slow
+def test_level_walking_converges_at_every_instant(ms_fmu, knee_fmu):
+    inp, res = run_stance(ms_fmu, knee_fmu, "level_walking")
+    check_every_instant(inp, res)

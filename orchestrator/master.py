@@ -625,13 +625,10 @@ class CoupledMaster:
                 mout = self.ms.get_values(self.ms_outputs)
                 F = np.clip(np.array([mout[f"F_{mu}"] for mu in self.knee_muscles]), self.f_lo, self.f_hi)
                 res.iterations = k + 1
-                kout, why = self._knee_step(j, F, t_end)
+                kout, U, M_mus = self._knee_iteration(res, j, F, t_end)
                 if kout is None:
-                    res.reason = f"iteration {k + 1}: {why}"
                     break
-                U, M_mus = self._knee_moments(kout)
-                res.ms_outputs, res.knee_outputs = mout, kout
-                res.residual_moment = float(np.max(np.abs(U)))
+                res.ms_outputs = mout
                 dF = float("inf") if F_prev is None else float(np.max(np.abs(F - F_prev)))
                 res.residual_force = dF
                 U_hist.append(U)
@@ -684,11 +681,19 @@ class CoupledMaster:
         res.ms_solves += 1
         return self.ms.do_step(t_end)
 
-    def _knee_step(self, j: int, F: np.ndarray, t_end: float) -> tuple[dict[str, float] | None, str]:
-        """Knee doStep with forces ``F`` at instant ``j``: (all knee outputs, "") or (None, reason)."""
+    def _knee_iteration(self, res: InstantResult, j: int, F: np.ndarray, t_end: float):
+        """Knee doStep with forces ``F`` at instant ``j`` as iteration ``res.iterations`` of ``res``: (all knee outputs,
+        U, M_mus), recorded in ``res`` (knee outputs, max|U|); (None, None, None) with ``res.reason`` on a Discard."""
         self.knee.set(self._knee_inputs(j, F))
         ok, why = self.knee.do_step(t_end)
-        return (self.knee.get_values(self.knee_outputs), "") if ok else (None, why)
+        if not ok:
+            res.reason = f"iteration {res.iterations}: {why}"
+            return None, None, None
+        kout = self.knee.get_values(self.knee_outputs)
+        U, M_mus = self._knee_moments(kout)
+        res.knee_outputs = kout
+        res.residual_moment = float(np.max(np.abs(U)))
+        return kout, U, M_mus
 
     def _begin_instant(self, j: int, pct: float | None):
         """Start instant ``j``: a failed-until-proven result, the end of its communication interval, the clocks,
@@ -732,13 +737,9 @@ class CoupledMaster:
                 if k:
                     self.knee.restore_state(knee_state)
                 res.iterations = k + 1
-                kout, why = self._knee_step(j, F, t_end)
+                kout, U, M_mus = self._knee_iteration(res, j, F, t_end)
                 if kout is None:
-                    res.reason = f"iteration {k + 1}: {why}"
                     break
-                U, M_mus = self._knee_moments(kout)
-                res.knee_outputs = kout
-                res.residual_moment = float(np.max(np.abs(U)))
                 U_hist.append(U)
                 Fin_hist.append(F.copy())
                 ok, why = self._ms_step(res, ms_state, self._ms_inputs(j, M_mus + U, kout), t_end)

@@ -60,25 +60,16 @@ def test_mot_missing_column(tmp_path):
     _expect(exc, p, 5, "knee_flex_r")
 
 
-def test_mot_text_in_number(tmp_path):
-    p = _mot(tmp_path, ["0\t1\t2", "0.1\tabc\t2"])
+@pytest.mark.parametrize("rows, line, column", [
+    (["0\t1\t2", "0.1\tabc\t2"], 7, "q1"),                   # text in a number
+    (["0\t1\t2", "0.2\t1\t2", "0.1\t1\t2"], 8, "time"),      # time not increasing
+    (["0\t1\t2", "0.1\t1"], 7, "q2"),                        # truncated line
+], ids=["text_in_number", "non_monotonic_time", "truncated_line"])
+def test_mot_broken_row(tmp_path, rows, line, column):
+    p = _mot(tmp_path, rows)
     with pytest.raises(InputError) as exc:
         read_opensim_table(p)
-    _expect(exc, p, 7, "q1")
-
-
-def test_mot_non_monotonic_time(tmp_path):
-    p = _mot(tmp_path, ["0\t1\t2", "0.2\t1\t2", "0.1\t1\t2"])
-    with pytest.raises(InputError) as exc:
-        read_opensim_table(p)
-    _expect(exc, p, 8, "time")
-
-
-def test_mot_truncated_line(tmp_path):
-    p = _mot(tmp_path, ["0\t1\t2", "0.1\t1"])
-    with pytest.raises(InputError) as exc:
-        read_opensim_table(p)
-    _expect(exc, p, 7, "q2")
+    _expect(exc, p, line, column)
 
 
 def test_mot_nan_and_row_count(tmp_path):

@@ -465,7 +465,7 @@ class KneeModel:
         MpT = RT @ res.moment_on_casting
         dvec = XT.p - XC.p  # p_T - p_C (reference points = body origins)
         if gc != "femur":
-            W[gc][:3] += MpT + np.cross(dvec, F)
+            W[gc][:3] += MpT + cross_rows(dvec, F)
             W[gc][3:] += F
         if gt != "femur":
             W[gt][:3] -= MpT
@@ -547,7 +547,7 @@ class KneeModel:
         if np.any(loads.extra_tibia_force):
             ext.append((o.copy(), scale * np.asarray(loads.extra_tibia_force, float)))
         for x, fx in ext:
-            W["tibia"][:3] += np.cross(x - o, fx)
+            W["tibia"][:3] += cross_rows(x - o, fx)
             W["tibia"][3:] += fx
         W["tibia"][:3] += scale * (Rw @ np.asarray(loads.free_moment, float))
         # contact

@@ -25,7 +25,7 @@ import numpy as np
 
 from .errors import ModelError
 from .osim import OsimModel, PathDef
-from .transforms import Transform
+from .transforms import Transform, cross_rows
 from .wrapping import wrap_segment
 
 
@@ -62,7 +62,7 @@ class PathGeometry:
         f = self.unit_forces()
         mask = np.array([b in body_set for b in self.bodies])
         F = f[mask].sum(axis=0)
-        M = np.cross(self.points[mask] - origin, f[mask]).sum(axis=0)
+        M = cross_rows(self.points[mask] - origin, f[mask]).sum(axis=0)
         return F, M
 
 

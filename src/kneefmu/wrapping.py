@@ -425,10 +425,10 @@ def _solve_geodesic(dims: np.ndarray, p: np.ndarray, s: np.ndarray, y0: np.ndarr
         gx[-1] += e3
         bases = _tangent_bases(y, hint)                       # (n,3,2)
         for k, c_h, rho_h, yq in ((0, c_p, rho_p, yp), (n - 1, c_s, rho_s, ys)):
-            tau = np.cross(yq, y[k])
+            tau = cross_rows(yq, y[k])
             tau /= _norm(tau)
             bases[k, :, 0] = tau                              # along the horizon circle
-            bases[k, :, 1] = np.cross(y[k], tau)              # frozen: leaves the horizon
+            bases[k, :, 1] = cross_rows(y[k], tau)            # frozen: leaves the horizon
         tb = dims[None, :, None] * bases                      # dx/du per node (n,3,2)
         gu = np.einsum("nij,ni->nj", tb, gx).reshape(-1)
         gnorm = float(np.max(np.abs(gu[free])))

@@ -57,7 +57,7 @@ def main(argv=None) -> int:
         with CoupledMaster(fmus[MS_FMU_NAME], fmus[KNEE_FMU_NAME], inp, o) as m:
             res = m.run(range(inp.n))
         wall = time.perf_counter() - t0
-        its = [(f"{r.iterations}*" if r.failed_attempts else str(r.iterations)) if r.converged
+        its = [(f"{r.iterations}*" if r.retried else str(r.iterations)) if r.converged
                else f"({r.iterations})" for r in res]
         total = sum(r.iterations for r in res if r.converged)
         print(f"{name:18s} {' '.join(its):40s} {total:6d} {sum(not r.converged for r in res):6d} "

@@ -36,6 +36,7 @@ import numpy as np
 from kneefmu.errors import InputError
 
 __all__ = ["Accelerator", "FixedPoint", "ConstantRelaxation", "Aitken", "IQNILS", "METHODS", "make_accelerator",
+           "method_settings",
            "FixedPointResult", "fixed_point_solve"]
 
 
@@ -51,7 +52,7 @@ class Accelerator:
         raise NotImplementedError
 
     def describe(self) -> dict:
-        """Settings of the method (written to the results file)."""
+        """Name and settings of the method (for logs; the results file records the run's options)."""
         return {"method": self.name}
 
 
@@ -190,6 +191,20 @@ class IQNILS(Accelerator):
 
 METHODS: dict[str, type[Accelerator]] = {"fixed-point": FixedPoint, "relaxation": ConstantRelaxation,
                                          "aitken": Aitken, "iqn-ils": IQNILS}
+
+
+def method_settings(method: str, omega: float | None = None, reuse: int = 0) -> dict:
+    """Constructor settings of ``method`` from the two common knobs: ``omega`` is the relaxation factor
+    (relaxation) or the first-step factor (aitken, iqn-ils), ``reuse`` the IQN-ILS column reuse; a method without
+    such a setting does not get it (fixed-point takes none)."""
+    s: dict = {}
+    if omega is not None and method == "relaxation":
+        s["omega"] = float(omega)
+    elif omega is not None and method in ("aitken", "iqn-ils"):
+        s["omega0"] = float(omega)
+    if method == "iqn-ils" and reuse:
+        s["reuse"] = int(reuse)
+    return s
 
 
 def make_accelerator(method: str, **settings) -> Accelerator:

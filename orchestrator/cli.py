@@ -19,9 +19,11 @@ from kneefmu.resources import gait_input_path
 from kneefmu.stance_inputs import (ANGLES, DEFAULT_MASS_KG, GRAVITY, GRF, MOMENTS, StanceInputs, load_stance_csv,
                                    resample, scale_to_mass)
 
-from .acceleration import METHODS
-from .master import DEFAULT_ANKLE_RESERVE, DEFAULT_FALLBACKS, DEFAULT_FORCE_TOLERANCE, DEFAULT_METHOD
+from .acceleration import METHODS, method_settings
+from .master import (DEFAULT_ANKLE_RESERVE, DEFAULT_FALLBACKS, DEFAULT_FORCE_TOLERANCE, DEFAULT_METHOD, INTERFACES,
+                     KNEE_FMU_NAME, MS_FMU_NAME, CoupledMaster, MasterOptions, ensure_fmus)
 
+DEFAULTS = MasterOptions()
 ACTIVITIES = {"level-walking": "level_walking", "stair-ascent": "stair_ascent"}
 
 
@@ -99,7 +101,7 @@ class Progress:
             line = (f"instant {r.index + 1}/{self.total} ({r.pct:g} %): {r.status} after {r.iterations} knee "
                     f"solves, max|U| {r.residual_moment:.3g} N·m, max|dF| {r.residual_force:.3g} N, "
                     f"{r.timings.get('wall', float('nan')):.2f} s")
-            if r.converged and r.failed_attempts:
+            if r.retried:
                 line += f" with {r.strategy} (retry)"
             if r.reason:
                 line += f" -- {r.reason}"
@@ -110,19 +112,12 @@ class Progress:
 # commands
 # --------------------------------------------------------------------------------------------------------------
 def cmd_run(args) -> int:
-    from .master import KNEE_FMU_NAME, MS_FMU_NAME, CoupledMaster, MasterOptions, ensure_fmus
     from .results import ResultsFile
 
     inputs, src = load_inputs(args.activity, args.inputs, args.body_mass)
     pct = parse_pct(args.pct)
     run_inputs = select_instants(inputs, pct)
-    settings = {}
-    if args.method in ("relaxation",):
-        settings["omega"] = args.omega
-    elif args.method in ("aitken", "iqn-ils"):
-        settings["omega0"] = args.omega
-    if args.method == "iqn-ils":
-        settings["reuse"] = args.reuse
+    settings = method_settings(args.method, args.omega, args.reuse)
     options = MasterOptions(moment_tolerance=args.tolerance, force_tolerance=args.force_tolerance,
                             max_iterations=args.max_iterations, method=args.method, method_settings=settings,
                             stop_on_failure=args.stop_on_failure, interface=args.interface,
@@ -186,7 +181,7 @@ def cmd_run(args) -> int:
     if not args.no_report and n_ok:
         from .report import make_report
 
-        report_dir = out.parent / (out.stem + "_report")
+        report_dir = report_dir_of(out)
         files, _ = make_report(out, report_dir)
         print(f"report: {len(files)} files in {report_dir}", flush=True)
     return 0 if n_ok == run_inputs.n else 1
@@ -216,13 +211,18 @@ def summary_text(out, results, status, n_total, wall, body_mass) -> str:
     if peaks:
         top = sorted(peaks.items(), key=lambda kv: -kv[1])[:6]
         lines.append("  peaks: " + ", ".join(f"{k} {v / bw:.2f} BW" for k, v in top))
-    retried = [r for r in results if r.converged and r.failed_attempts]
+    retried = [r for r in results if r.retried]
     if retried:
-        lines.append(f"  converged on a retry: " + ", ".join(f"{r.pct:g} % ({r.strategy})" for r in retried))
+        lines.append("  converged on a retry: " + ", ".join(f"{r.pct:g} % ({r.strategy})" for r in retried))
     for r in results:
         if not r.converged:
             lines.append(f"  failed {r.pct:g} %: {r.reason}")
     return "\n".join(lines)
+
+
+def report_dir_of(results: Path) -> Path:
+    """Default folder of the report of a results file: ``<folder>/<stem>_report``."""
+    return results.parent / (results.stem + "_report")
 
 
 def parse_fallbacks(text: str) -> tuple[str, ...]:
@@ -234,8 +234,7 @@ def parse_fallbacks(text: str) -> tuple[str, ...]:
 def cmd_report(args) -> int:
     from .report import make_report
 
-    out = Path(args.out) if args.out else Path(args.results).with_suffix("").parent / (Path(args.results).stem
-                                                                                        + "_report")
+    out = Path(args.out) if args.out else report_dir_of(Path(args.results))
     pressure_at = None
     if args.pressure_at:
         try:
@@ -341,20 +340,22 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--method", default=DEFAULT_METHOD, choices=list(METHODS),
                    help=f"interface acceleration (on the interface chosen by --interface; default {DEFAULT_METHOD}, see "
                         "benchmarks/bench_coupled.py)")
-    r.add_argument("--interface", default="moments", choices=["moments", "forces"],
+    r.add_argument("--interface", default="moments", choices=list(INTERFACES),
                    help="interface the acceleration works on: the MS unit's knee moment demand (3 values, default) "
                         "or the 13 knee-crossing muscle forces")
     r.add_argument("--omega", type=float, default=0.5, help="relaxation factor (relaxation) or first-step factor "
                    "(aitken, iqn-ils); default 0.5")
     r.add_argument("--reuse", type=int, default=0, help="iqn-ils: reuse the columns of this many previous "
                    "instants (default 0)")
-    r.add_argument("--tolerance", type=float, default=0.8, metavar="N·m",
-                   help="convergence: every unbalanced knee moment below this (default 0.8 N·m)")
+    r.add_argument("--tolerance", type=float, default=DEFAULTS.moment_tolerance, metavar="N·m",
+                   help=f"convergence: every unbalanced knee moment below this (default {DEFAULTS.moment_tolerance:g} "
+                        "N·m)")
     r.add_argument("--force-tolerance", type=float, default=DEFAULT_FORCE_TOLERANCE, metavar="N",
                    help="convergence: largest change of a knee-crossing muscle force between two iterations "
                         f"(default {DEFAULT_FORCE_TOLERANCE:g} N)")
-    r.add_argument("--max-iterations", type=int, default=30, metavar="N",
-                   help="knee solves allowed per instant before it is recorded as failed (default 30)")
+    r.add_argument("--max-iterations", type=int, default=DEFAULTS.max_iterations, metavar="N",
+                   help="knee solves allowed per attempt at an instant before the attempt fails (default "
+                        f"{DEFAULTS.max_iterations})")
     r.add_argument("--ankle-reserve", type=float, default=DEFAULT_ANKLE_RESERVE, metavar="N·m",
                    help="capacity of the explicit ankle-dorsiflexion reserve actuator of the MS unit (the 34 muscles "
                         f"have no dorsiflexor; its moment is recorded per instant); 0 = none (default "

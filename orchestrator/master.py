@@ -57,15 +57,13 @@ from kneefmu.errors import InputError, ModelError
 from kneefmu_fmus.host import close_log, open_log, process_callbacks
 from kneefmu.stance_inputs import ANGLES, PELVIS, StanceInputs
 
-from .acceleration import METHODS, Accelerator, make_accelerator
+from .acceleration import METHODS, Accelerator, make_accelerator, method_settings
 
-__all__ = ["MS_DOFS", "HIP_DOFS", "KNEE_DOFS", "ANKLE_DOFS", "MS_FMU_NAME", "KNEE_FMU_NAME", "FmuInstance",
-           "MasterOptions", "InstantResult", "CoupledMaster", "ensure_fmus", "instant_time"]
+__all__ = ["MS_DOFS", "KNEE_DOFS", "MS_FMU_NAME", "KNEE_FMU_NAME", "FmuInstance", "MasterOptions", "InstantResult",
+           "CoupledMaster", "ensure_fmus", "instant_time"]
 
-HIP_DOFS = ("hip_flex_r", "hip_add_r", "hip_rot_r")
-KNEE_DOFS = ("knee_flex_r", "knee_add_r", "knee_rot_r")
-ANKLE_DOFS = ("ankle_flex_r",)
-MS_DOFS = HIP_DOFS + KNEE_DOFS + ANKLE_DOFS
+MS_DOFS = ANGLES  # the MS unit's 7 moment equations, in the order of the input angles and moments
+KNEE_DOFS = ANGLES[3:6]  # knee_flex_r, knee_add_r, knee_rot_r
 MS_FMU_NAME = "MusculoskeletalOptimizer"
 KNEE_FMU_NAME = "KneeModel"
 INTERFACES = ("moments", "forces")
@@ -149,11 +147,11 @@ class FmuInstance:
         """Set variables by name (Real / Integer / Boolean / String per the model description)."""
         by_type: dict[str, tuple[list, list]] = {}
         for name, value in values.items():
-            t = self.vars[name].type if name in self.vars else None
-            if t is None:
+            v = self.vars.get(name)
+            if v is None:
                 raise ModelError(f"{self.model_name} has no variable '{name}'")
-            vrs, vals = by_type.setdefault(t, ([], []))
-            vrs.append(self._vr(name))
+            vrs, vals = by_type.setdefault(v.type, ([], []))
+            vrs.append(v.valueReference)
             vals.append(value)
         for t, (vrs, vals) in by_type.items():
             if t == "Real":
@@ -305,7 +303,8 @@ class InstantResult:
     iterations: int = 0                           #: knee solves (of every attempt)
     strategy: str = ""                            #: the attempt these results are from (method [+ free-rotations])
     failed_attempts: list[str] = field(default_factory=list)  #: earlier attempts: "<strategy>: <reason>"
-    ms_solves: int = 0
+    ms_solves: int = 0                            #: MS solves (of every attempt)
+    demand: np.ndarray | None = None              #: final knee moment demand (moment interface), N·m
     residual_moment: float = float("nan")         #: max |U| of the last knee solve
     residual_force: float = float("nan")          #: max |F~ - F| of the last iteration
     U_history: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
@@ -322,6 +321,11 @@ class InstantResult:
     @property
     def converged(self) -> bool:
         return self.status == "converged"
+
+    @property
+    def retried(self) -> bool:
+        """Converged on a retry (an earlier attempt failed)."""
+        return self.converged and bool(self.failed_attempts)
 
     def forces(self, muscles: Sequence[str]) -> np.ndarray:
         return np.array([self.ms_outputs.get(f"F_{m}", np.nan) for m in muscles])
@@ -349,9 +353,13 @@ class _StallWatch:
         return bool(self.why)
 
     def reason(self, res: "InstantResult") -> str:
-        return (f"{self.why} ({res.iterations} knee solves): max|U| = {res.residual_moment:.3g} N·m (tolerance "
-                f"{self.o.moment_tolerance:g}), max|dF| = {res.residual_force:.3g} N (tolerance "
-                f"{self.o.force_tolerance:g})")
+        return f"{self.why} ({res.iterations} knee solves): {_residuals(res, self.o)}"
+
+
+def _residuals(res: "InstantResult", o: MasterOptions) -> str:
+    """The residuals of ``res`` against the tolerances, for failure reasons."""
+    return (f"max|U| = {res.residual_moment:.3g} N·m (tolerance {o.moment_tolerance:g}), max|dF| = "
+            f"{res.residual_force:.3g} N (tolerance {o.force_tolerance:g})")
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -403,8 +411,8 @@ class CoupledMaster:
             raise InputError("normalised inputs: scale them to a body mass first (scale_to_mass)",
                              column="normalised")
         self.progress = progress
-        self.accelerator: Accelerator = make_accelerator(self.options.method, **self.options.method_settings)
         o = self.options
+        self.free_rotations = o.free_rotations  # of the attempt being run (a retry may free them for one instant)
         t0 = instant_time(first_index)
         ms_par = {}
         if o.sigma_max is not None:
@@ -440,6 +448,8 @@ class CoupledMaster:
         self.previous_forces: np.ndarray | None = None
         self.previous_demand: np.ndarray | None = None  # converged knee moment demand (moment interface)
         self.previous_knee_out: dict[str, float] | None = None
+        self._plan = self._attempt_plan()
+        self.accelerator: Accelerator = self._plan[0][2]  # of the attempt being run
 
     # --- interface discovery ---------------------------------------------------------------------------------
     def _discover(self) -> None:
@@ -478,7 +488,7 @@ class CoupledMaster:
     def _knee_inputs(self, j: int, F: np.ndarray) -> dict[str, float]:
         row = self._row(j)
         vals = {f"F_{m}": float(f) for m, f in zip(self.knee_muscles, F)}
-        knee_in = set(self.knee.vars)
+        knee_in = self.knee.vars
         for a, v in zip(ANGLES, row["angles"]):
             if f"q_{a}" in knee_in:
                 vals[f"q_{a}"] = float(v)
@@ -490,6 +500,8 @@ class CoupledMaster:
             vals[c] = float(v)
         for d in KNEE_DOFS:
             vals[f"M_id_{d}"] = float(row["moments"][ANGLES.index(d)])
+        if self.can_free_rotations:  # every step says the mode: a restored FMU state holds the one it was saved in
+            vals["free_secondary_rotations"] = self.free_rotations
         return vals
 
     def _ms_inputs(self, j: int, knee_moments: np.ndarray | None, knee_out: dict[str, float] | None):
@@ -506,7 +518,7 @@ class CoupledMaster:
         if knee_out is not None:
             for n in self.secondary_names:
                 pose[n] = float(knee_out[n])
-            if self.options.free_rotations:  # the knee unit's solved ab/adduction and rotation
+            if self.free_rotations:  # the knee unit's solved ab/adduction and rotation
                 for c in ("knee_add_r", "knee_rot_r"):
                     if f"q_{c}_eq" in knee_out:
                         pose[f"q_{c}"] = float(knee_out[f"q_{c}_eq"])
@@ -514,89 +526,91 @@ class CoupledMaster:
                 vals[n] = float(knee_out[n])
         vals.update(pose)
         vals["use_deformed_insertions"] = knee_out is not None and bool(self.ins_names)
+        if self.can_free_rotations:
+            vals["balance_knee_secondary"] = not self.free_rotations
         return vals
 
     # --- one instant -----------------------------------------------------------------------------------------
-    def run_instant(self, j: int, pct: float | None = None) -> InstantResult:
-        """Instant ``j`` with the main method; when it fails, the same instant again from the same FMU states and
-        warm starts with each of ``options.fallbacks`` in turn until one converges. The result is the last
-        attempt's, with the knee solves and times of all attempts and the reasons of the failed ones."""
+    def _attempt_plan(self) -> list[tuple[str, bool, Accelerator]]:
+        """(method, free rotations, accelerator) of the main attempt and of each retry in ``options.fallbacks`` (a
+        retry identical to an earlier attempt is dropped; free-rotations only when both FMUs can switch). Every
+        attempt has an accelerator of its own: histories of different attempts, or of interfaces of different size,
+        never mix."""
         o = self.options
-        plan = [(o.method, o.free_rotations)]
+        omega = o.method_settings.get("omega", o.method_settings.get("omega0"))
+        plan = [(o.method, o.free_rotations, make_accelerator(o.method, **o.method_settings))]
         for fb in o.fallbacks:
             if fb == FREE_ROTATIONS and not self.can_free_rotations:
                 continue
-            step = (o.method, True) if fb == FREE_ROTATIONS else (fb, o.free_rotations)
-            if step not in plan:
-                plan.append(step)
-        if len(plan) == 1:
-            return self._attempt(j, pct, *plan[0])
-        saved = (self.ms.save_state(), self.knee.save_state())
-        warm = (self.previous_demand, self.previous_knee_out, self.previous_forces)
-        failed, solves, times = [], 0, {}
+            method, free = (o.method, True) if fb == FREE_ROTATIONS else (fb, o.free_rotations)
+            if (method, free) in [(p[0], p[1]) for p in plan]:
+                continue
+            settings = o.method_settings if method == o.method else method_settings(method, omega)
+            plan.append((method, free, make_accelerator(method, **settings)))
+        return plan
+
+    def run_instant(self, j: int, pct: float | None = None) -> InstantResult:
+        """Instant ``j`` with the main method; when it fails, the same instant again from the same FMU states and
+        warm starts with each of ``options.fallbacks`` in turn until one converges. The result is the last
+        attempt's, with the knee and MS solves and times of all attempts and the reasons of the failed ones; its
+        converged solution starts the next instant."""
+        states = (self.ms.save_state(), self.knee.save_state())  # restored before every repeated doStep
+        failed, solves, ms_solves, times = [], 0, 0, {}
         try:
-            for n, (method, free) in enumerate(plan):
+            for n, (method, free, acc) in enumerate(self._plan):
                 if n:
-                    self.ms.restore_state(saved[0])
-                    self.knee.restore_state(saved[1])
-                    self.previous_demand, self.previous_knee_out, self.previous_forces = warm
-                res = self._attempt(j, pct, method, free)
+                    self.ms.restore_state(states[0])
+                    self.knee.restore_state(states[1])
+                res = self._attempt(j, pct, states, method, free, acc)
                 solves += res.iterations
-                for k, v in res.timings.items():
-                    times[k] = times.get(k, 0.0) + v
+                ms_solves += res.ms_solves
+                for key, v in res.timings.items():
+                    times[key] = times.get(key, 0.0) + v
                 if res.converged:
                     break
                 failed.append(f"{res.strategy}: {res.reason} [{res.iterations} knee solves, "
                               f"{res.timings.get('wall', float('nan')):.1f} s]")
         finally:
-            self.ms.free_state(saved[0])
-            self.knee.free_state(saved[1])
-        res.iterations, res.timings = solves, times
-        res.failed_attempts = failed[:-1] if not res.converged else failed
-        if not res.converged and len(failed) > 1:
+            self.ms.free_state(states[0])
+            self.knee.free_state(states[1])
+        res.iterations, res.ms_solves, res.timings = solves, ms_solves, times
+        res.failed_attempts = failed if res.converged else failed[:-1]
+        if len(failed) > 1 and not res.converged:
             res.reason = "every strategy failed: " + "; ".join(failed)
+        self._warm_start_next(res, instant_time(j) + 1.0)
         return res
 
-    def _attempt(self, j: int, pct: float | None, method: str, free: bool) -> InstantResult:
-        """One attempt at instant ``j`` with acceleration ``method``, knee ab/adduction and rotation free or not
-        (FMU parameters, master settings and accelerator switched for the attempt and switched back after)."""
-        o = self.options
-        main = (self.accelerator, o.free_rotations)
-        if method != o.method:
-            self.accelerator = make_accelerator(method, **self._method_settings(method))
-        if free != o.free_rotations:
+    def _attempt(self, j: int, pct: float | None, states, method: str, free: bool, acc: Accelerator
+                 ) -> InstantResult:
+        """One attempt at instant ``j`` from the saved FMU ``states`` with accelerator ``acc`` (of ``method``),
+        knee ab/adduction and rotation free or not (FMU parameters switched for the attempt and back after)."""
+        main = self.options.free_rotations
+        self.accelerator = acc
+        if free != main:
             self._set_free_rotations(free)
         try:
-            res = self._run_instant_moments(j, pct) if o.interface == "moments" else self._run_instant_forces(j, pct)
+            run = self._run_instant_moments if self.options.interface == "moments" else self._run_instant_forces
+            res = run(j, pct, states)
         finally:
-            if free != main[1]:
-                self._set_free_rotations(main[1])
-            self.accelerator = main[0]
+            if free != main:
+                self._set_free_rotations(main)
         res.strategy = method + (f" + {FREE_ROTATIONS}" if free else "")
         return res
 
-    def _method_settings(self, method: str) -> dict:
-        """Settings of a fallback method: the main method's omega (relaxation factor or first step), no others."""
-        ms = self.options.method_settings
-        omega = ms.get("omega", ms.get("omega0"))
-        if omega is None:
-            return {}
-        return {"omega": omega} if method == "relaxation" else ({"omega0": omega} if method in ("aitken", "iqn-ils")
-                                                                else {})
-
     def _set_free_rotations(self, free: bool) -> None:
         """Knee ab/adduction and rotation solved by the knee FMU (its MS rows released) or prescribed."""
-        self.options.free_rotations = free
+        self.free_rotations = free
         self.knee.set({"free_secondary_rotations": free})
         self.ms.set({"balance_knee_secondary": not free})
 
-    def _run_instant_moments(self, j: int, pct: float | None = None) -> InstantResult:
+    def _run_instant_moments(self, j: int, pct: float | None, states) -> InstantResult:
         """Iteration on the knee moment demand m (3): MS solve with knee rows m -> forces F -> knee solve -> U, M_mus
         -> m~ = M_mus + U -> m <- accelerate(m, m~). Converged when max|U| and the change of the knee-crossing forces
         between two iterations are within tolerance (at least two iterations, so that the MS solve has used the
         insertions and secondary pose of a knee solve of this instant)."""
         o = self.options
-        res, t_end, clock, ms_state, knee_state = self._begin_instant(j, pct)
+        ms_state, knee_state = states
+        res, t_end, clock = self._begin_instant(j, pct)
         pct = res.pct
         U_hist, dF_hist, Fin_hist, Fout_hist = [], [], [], []
         stall = _StallWatch(o)
@@ -633,8 +647,8 @@ class CoupledMaster:
                 res.residual_force = dF
                 U_hist.append(U)
                 dF_hist.append(dF)
-                Fin_hist.append(F.copy())
-                Fout_hist.append(F.copy())
+                Fin_hist.append(F)
+                Fout_hist.append(F)
                 if self.progress:
                     self.progress(j, pct, k + 1, res.residual_moment, dF)
                 if k >= 1 and res.residual_moment <= o.moment_tolerance and dF <= o.force_tolerance:
@@ -648,24 +662,19 @@ class CoupledMaster:
             else:
                 res.reason = self._not_converged(res)
         finally:
-            self._finish(res, (ms_state, knee_state), U_hist, dF_hist, Fin_hist, Fout_hist, clock)
-        self._warm_start_next(res, t_end)
-        self.previous_demand = m if res.converged else None
-        self.previous_knee_out = kout if res.converged else None
+            self._finish(res, U_hist, dF_hist, Fin_hist, Fout_hist, clock)
+        res.demand = m
         return res
 
     def _next_demand(self, m: np.ndarray, m_tilde: np.ndarray) -> np.ndarray:
         """Accelerated knee moment demand. With free rotations the MS unit's knee_add/knee_rot rows are released,
         so only the flexion demand is iterated; the other two just record what the muscles produce."""
-        if not self.options.free_rotations:
+        if not self.free_rotations:
             return self.accelerator.update(m, m_tilde)
         return np.concatenate([self.accelerator.update(m[:1], m_tilde[:1]), m_tilde[1:]])
 
     def _not_converged(self, res: InstantResult) -> str:
-        o = self.options
-        return (f"not converged in {o.max_iterations} knee solves: max|U| = {res.residual_moment:.3g} N·m "
-                f"(tolerance {o.moment_tolerance:g}), max|dF| = {res.residual_force:.3g} N "
-                f"(tolerance {o.force_tolerance:g})")
+        return f"not converged in {self.options.max_iterations} knee solves: {_residuals(res, self.options)}"
 
     @staticmethod
     def _knee_moments(kout: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
@@ -696,18 +705,16 @@ class CoupledMaster:
         return kout, U, M_mus
 
     def _begin_instant(self, j: int, pct: float | None):
-        """Start instant ``j``: a failed-until-proven result, the end of its communication interval, the clocks,
-        and both FMUs' states saved for the repeated doSteps; the acceleration history is reset."""
+        """Start an attempt at instant ``j``: a failed-until-proven result, the end of its communication interval
+        and the clocks; the acceleration history is reset."""
         pct = float(self.inputs.pct[j] if pct is None else pct)
         res = InstantResult(index=j, pct=pct, status="failed", knee_muscles=self.knee_muscles)
         clock = (time.perf_counter(), self.knee.step_time, self.ms.step_time)
         self.accelerator.new_instant()
-        return res, instant_time(j) + 1.0, clock, self.ms.save_state(), self.knee.save_state()
+        return res, instant_time(j) + 1.0, clock
 
-    def _finish(self, res, states, U_hist, dF_hist, Fin_hist, Fout_hist, clock) -> None:
-        """End of instant ``res``: free the saved (MS, knee) states, store the histories and timings."""
-        self.ms.free_state(states[0])
-        self.knee.free_state(states[1])
+    def _finish(self, res, U_hist, dF_hist, Fin_hist, Fout_hist, clock) -> None:
+        """End of an attempt ``res``: store the histories and timings."""
         wall0, knee_t0, ms_t0 = clock
         res.U_history = np.array(U_hist).reshape(-1, 3)
         res.force_change_history = np.array(dF_hist)
@@ -718,9 +725,10 @@ class CoupledMaster:
         res.timings = {"wall": time.perf_counter() - wall0, "knee": self.knee.step_time - knee_t0,
                        "ms": self.ms.step_time - ms_t0}
 
-    def _run_instant_forces(self, j: int, pct: float | None = None) -> InstantResult:
+    def _run_instant_forces(self, j: int, pct: float | None, states) -> InstantResult:
         o = self.options
-        res, t_end, clock, ms_state, knee_state = self._begin_instant(j, pct)
+        ms_state, knee_state = states
+        res, t_end, clock = self._begin_instant(j, pct)
         pct = res.pct
         U_hist, dF_hist, Fin_hist, Fout_hist = [], [], [], []
         stall = _StallWatch(o)
@@ -765,15 +773,17 @@ class CoupledMaster:
             else:
                 res.reason = self._not_converged(res)
         finally:
-            self._finish(res, (ms_state, knee_state), U_hist, dF_hist, Fin_hist, Fout_hist, clock)
-        self._warm_start_next(res, t_end)
+            self._finish(res, U_hist, dF_hist, Fin_hist, Fout_hist, clock)
         return res
 
     def _warm_start_next(self, res: InstantResult, t_end: float) -> None:
-        """After instant ``res``: its converged forces start the next instant (none after a failure); read the
-        pressure maps of a converged instant."""
-        self.previous_forces = res.forces(self.knee_muscles) if res.converged else None
-        if res.converged:
+        """After instant ``res``: its converged forces, knee moment demand and knee outputs start the next instant
+        (none after a failure); read the pressure maps of a converged instant."""
+        ok = res.converged
+        self.previous_forces = res.forces(self.knee_muscles) if ok else None
+        self.previous_demand = res.demand if ok else None
+        self.previous_knee_out = res.knee_outputs if ok else None
+        if ok:
             res.pressure_maps = self._read_pressure_maps(t_end)
 
     def _read_pressure_maps(self, t_end: float) -> dict[str, np.ndarray] | None:

@@ -80,12 +80,10 @@ class ResultsFile:
     # --- creation / resume ------------------------------------------------------------------------------------
     @classmethod
     def create(cls, path: str | Path, *, inputs: StanceInputs, activity: str, input_file: str | Path,
-               options: dict, muscles: Sequence[str] = (), knee_muscles: Sequence[str] = (),
-               overwrite: bool = True) -> "ResultsFile":
+               options: dict, muscles: Sequence[str] = (), knee_muscles: Sequence[str] = ()) -> "ResultsFile":
+        """A new results file at ``path`` (an existing one is replaced; ``--resume`` uses :meth:`resume`)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        if path.exists() and not overwrite:
-            raise InputError("results file exists (use --resume to continue it)", source=str(path))
         versions = package_versions()
         with h5py.File(path, "w") as f:
             a = f.attrs
@@ -143,10 +141,6 @@ class ResultsFile:
         """Instants completely written: index -> status."""
         with h5py.File(self.path, "r") as f:
             return {int(n): str(g.attrs["status"]) for n, g in f["instants"].items() if not n.endswith(".partial")}
-
-    def options(self) -> dict:
-        with h5py.File(self.path, "r") as f:
-            return json.loads(f.attrs["options"])
 
     def converged_forces(self, index: int, muscles: Sequence[str]) -> np.ndarray | None:
         """Final MS forces of instant ``index`` if it converged, else None."""

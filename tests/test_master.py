@@ -136,6 +136,13 @@ def test_failed_attempt_is_retried_from_the_instant_start_with_the_fallback(fmus
     assert "; relaxation: not converged in 2 knee solves" in res[0].reason and res[0].iterations == 4
     with pytest.raises(Exception, match="fallback"):
         MasterOptions(fallbacks=("newton",)).validate()
+    # every attempt has an accelerator of its own (their histories never mix); free-rotations needs tunable
+    # parameters the double does not have, so it is left out of the plan
+    o = MasterOptions(method="iqn-ils", method_settings={"omega0": 0.3, "reuse": 2},
+                      fallbacks=("relaxation", "free-rotations", "iqn-ils"))
+    with CoupledMaster(fmus["ms"], fmus["double"], inp, o) as m:
+        assert [(p[0], p[1]) for p in m._plan] == [("iqn-ils", False), ("relaxation", False)]
+        assert m._plan[0][2] is not m._plan[1][2] and m._plan[1][2].omega == 0.3
 
 
 def test_knee_discard_and_iteration_limit(fmus, walking):

@@ -92,6 +92,7 @@ class KneefmuSlave(Fmi2Slave):
         self._meta: dict[str, VariableMeta] = {}
         self._meta_by_vr: dict[int, VariableMeta] = {}
         self._internal_state_attrs: list[str] = []
+        self._vars_by_name: dict = {}
         self._setter_errors: dict[int, str] = {}
         self._init_error: str | None = None   # setup/initialisation failed: permanent for this instance
         self._state_error: str | None = None  # rollback or fmi2SetFMUstate failed: cleared by a good SetFMUstate
@@ -207,12 +208,15 @@ class KneefmuSlave(Fmi2Slave):
                          setter=setter, default="")
 
     def add_real_array(self, attr: str, names: Sequence[str], *, causality: str, description: str | Sequence[str],
-                       unit: str = "1", start: float | Sequence[float] | None = None, **kwargs) -> list[Real]:
+                       unit: str | Sequence[str] = "1", start: float | Sequence[float] | None = None,
+                       min: float | Sequence[float] | None = None, max: float | Sequence[float] | None = None,
+                       **kwargs) -> list[Real]:
         """Register the elements of the float64 array ``self.<attr>`` as scalar Reals ``names[i]``.
 
         ``self.<attr>`` is created (from ``start``, or zeros) if it does not exist; it keeps its identity: setters
-        write into it in place, so numpy code can use it directly. ``description`` may be one string (the element
-        name is appended) or one per element. Other keyword arguments as in :meth:`add_real`.
+        write into it in place, so numpy code can use it directly, and every element is part of the FMU state.
+        ``description`` may be one string (the element name is appended) or one per element; ``unit``, ``min`` and
+        ``max`` one value or one per element. Other keyword arguments as in :meth:`add_real`.
         """
         n = len(names)
         if getattr(self, attr, None) is None:
@@ -222,9 +226,14 @@ class KneefmuSlave(Fmi2Slave):
             raise ValueError(f"self.{attr} must be a float array of shape ({n},), got {getattr(arr, 'shape', None)}")
         if start is not None:
             arr[:] = np.broadcast_to(np.asarray(start, float), (n,))
-        descs = [description] * n if isinstance(description, str) else list(description)
-        if len(descs) != n:
-            raise ValueError(f"{len(descs)} descriptions for {n} names")
+        def per_element(value, what):
+            vals = [value] * n if value is None or isinstance(value, (str, int, float)) else list(value)
+            if len(vals) != n:
+                raise ValueError(f"{len(vals)} {what} for {n} names")
+            return vals
+
+        descs = per_element(description, "descriptions")
+        units, mins, maxs = per_element(unit, "units"), per_element(min, "minima"), per_element(max, "maxima")
         out = []
         for i, name in enumerate(names):
             desc = descs[i] if not isinstance(description, str) else f"{description} ({name})"
@@ -235,8 +244,8 @@ class KneefmuSlave(Fmi2Slave):
             def setter(v, i=i):
                 getattr(self, attr)[i] = v
 
-            out.append(self.add_real(name, causality=causality, description=desc, unit=unit,
-                                     start=float(arr[i]), getter=getter, setter=setter, **kwargs))
+            out.append(self.add_real(name, causality=causality, description=desc, unit=units[i], min=mins[i],
+                                     max=maxs[i], start=float(arr[i]), getter=getter, setter=setter, **kwargs))
         return out
 
     def register_internal_state(self, *attrs: str) -> None:
@@ -446,7 +455,9 @@ class KneefmuSlave(Fmi2Slave):
             raise ValueError(f"not a valid kneefmu FMU state {detail}".rstrip())
         if state.get("model") != self.modelName:
             raise ValueError(f"FMU state of model '{state.get('model')}' cannot be set on '{self.modelName}'")
-        by_name = {v.name: v for v in self.vars.values()}
+        if len(self._vars_by_name) != len(self.vars):  # variables are all registered in __init__: built once
+            self._vars_by_name = {v.name: v for v in self.vars.values()}
+        by_name = self._vars_by_name
         for name, value in state["variables"].items():
             var = by_name.get(name)
             if var is None or var.setter is None:

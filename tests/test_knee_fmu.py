@@ -97,11 +97,16 @@ def test_state_restore_repeats_a_warm_step(fmu_path):
         drv.set(_inputs(c0))
         assert drv.do_step(drv.time + 1.0)[0]
         drv.set(_inputs(c1))
+        every = [n for n in drv.names("output", ("Real",))]
+        saved = drv.get_real(every)
         state = drv.save_state()
         assert drv.do_step(drv.time + 1.0)[0]
         first = _outputs(drv)
         it1 = drv.get_values(["iterations"])["iterations"]
         drv.restore_state(state)
+        # every output is part of the state: secondary kinematics and contact included
+        changed = [n for n, a, b in zip(every, saved, drv.get_real(every)) if a != b]
+        assert not changed, changed[:5]
         assert drv.do_step(drv.time + 1.0)[0]
         again = _outputs(drv)
         assert drv.get_values(["iterations"])["iterations"] == it1 and it1 < 15  # warm: a few Newton iterations

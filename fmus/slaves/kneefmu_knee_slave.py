@@ -110,16 +110,14 @@ class KneeModel(KneefmuSlave):
         self.add_real_array("ins", ins_names, causality="output", unit="m", start=0.0,
                             description="Deformed insertion (femur_r frame) of a knee-crossing muscle path point")
         self._coord_names = km.free_coordinate_names()
-        self.coords = np.zeros(len(self._coord_names))
-        for i, c in enumerate(self._coord_names):
-            self._add_element("coords", i, f"q_{c}", coordinate_unit(c), f"Secondary kinematics: OpenSim coordinate {c}")
-        self._contact_names = [f"{short}_{fld}" for short in COMPARTMENTS.values() for fld, _, _ in CONTACT_FIELDS]
-        self.contact_out = np.zeros(len(self._contact_names))
-        i = 0
-        for short in COMPARTMENTS.values():
-            for fld, unit, desc in CONTACT_FIELDS:
-                self._add_element("contact_out", i, f"{short}_{fld}", unit, f"{desc}, compartment {short}")
-                i += 1
+        self.add_real_array("coords", [f"q_{c}" for c in self._coord_names], causality="output", start=0.0,
+                            unit=[coordinate_unit(c) for c in self._coord_names],
+                            description=[f"Secondary kinematics: OpenSim coordinate {c}" for c in self._coord_names])
+        contact = [(f"{short}_{fld}", unit, f"{desc}, compartment {short}")
+                   for short in COMPARTMENTS.values() for fld, unit, desc in CONTACT_FIELDS]
+        self._contact_names = [c[0] for c in contact]
+        self.add_real_array("contact_out", self._contact_names, causality="output", start=0.0,
+                            unit=[c[1] for c in contact], description=[c[2] for c in contact])
         groups = sorted({ligament_group(n) for n in km.ligament_names})
         self._lig_groups = groups
         self.add_real_array("lig_group", array_names("lig_", groups), causality="output", unit="N", start=0.0,
@@ -149,11 +147,6 @@ class KneeModel(KneefmuSlave):
         self._latest = None  # latest converged KneeSolution of this instance (unknowns, pose, loads): a solver hint
         # for the Newton start and its continuation, not FMU state
         self._latest_rot: tuple[float, float] | None = None
-
-    def _add_element(self, attr: str, i: int, name: str, unit: str, description: str) -> None:
-        """Register element i of the output array self.<attr> as the Real output ``name``."""
-        self.add_real(name, causality="output", unit=unit, start=0.0, description=description,
-                      getter=lambda: float(getattr(self, attr)[i]))
 
     def initialize(self) -> None:
         self.unit = KneeUnit(self.knee, contact_law=CONTACT_LAWS[self.contact_law], fidelity=self.fidelity,

@@ -49,17 +49,9 @@ class MusculoskeletalOptimizer(KneefmuSlave):
         lo = [sk.coordinates[c].range[0] for c in POSE_COORDS]
         hi = [sk.coordinates[c].range[1] for c in POSE_COORDS]
         defaults = [sk.coordinates[c].default for c in POSE_COORDS]
-        self.pose_values = np.array(defaults, dtype=float)
-        for i, c in enumerate(POSE_COORDS):
-            def getter(i=i):
-                return float(self.pose_values[i])
-
-            def setter(v, i=i):
-                self.pose_values[i] = v
-
-            self.add_real(f"q_{c}", causality="input", unit=coordinate_unit(c), start=defaults[i], min=lo[i], max=hi[i],
-                          description=f"Pose coordinate {c} (OpenSim coordinate of smith2019)", getter=getter,
-                          setter=setter)
+        self.add_real_array("pose_values", [f"q_{c}" for c in POSE_COORDS], causality="input", start=defaults,
+                            unit=[coordinate_unit(c) for c in POSE_COORDS], min=lo, max=hi,
+                            description=[f"Pose coordinate {c} (OpenSim coordinate of smith2019)" for c in POSE_COORDS])
         self.insertions = self.model.insertion_points()
         default_state = self.model.evaluate({})
         X_femur_inv = default_state.body_poses["femur_r"].inverse()

@@ -168,7 +168,9 @@ def cmd_run(args) -> int:
 
             for j in todo:
                 if master.previous_forces is None and j - 1 in done:
-                    master.previous_forces = rf.converged_forces(j - 1, master.knee_muscles)
+                    stored = rf.converged_outputs(j - 1)
+                    if stored is not None:
+                        master.warm_start_from(*stored)
                 r = master.run_instant(j)
                 on_result(r)
                 if not r.converged and options.stop_on_failure:

@@ -786,6 +786,16 @@ class CoupledMaster:
         if ok:
             res.pressure_maps = self._read_pressure_maps(t_end)
 
+    def warm_start_from(self, ms_outputs: dict[str, float], knee_outputs: dict[str, float]) -> None:
+        """Warm starts of the next instant from the outputs of a converged instant run earlier (``--resume``): its
+        forces and knee outputs, and as the knee moment demand the MS unit's knee moments (within the MS moment
+        tolerance of the demand it met)."""
+        self.previous_forces = np.array([float(ms_outputs[f"F_{m}"]) for m in self.knee_muscles])
+        demand = [f"M_mus_{d}" for d in KNEE_DOFS]
+        self.previous_demand = (np.array([float(ms_outputs[n]) for n in demand])
+                                if all(n in ms_outputs for n in demand) else None)
+        self.previous_knee_out = dict(knee_outputs)
+
     def _read_pressure_maps(self, t_end: float) -> dict[str, np.ndarray] | None:
         """Per-triangle pressure maps (Pa) the knee FMU wrote for its last step ending at ``t_end``."""
         if self._pressure_dir is None:

@@ -142,13 +142,18 @@ class ResultsFile:
         with h5py.File(self.path, "r") as f:
             return {int(n): str(g.attrs["status"]) for n, g in f["instants"].items() if not n.endswith(".partial")}
 
-    def converged_forces(self, index: int, muscles: Sequence[str]) -> np.ndarray | None:
-        """Final MS forces of instant ``index`` if it converged, else None."""
+    def converged_outputs(self, index: int) -> tuple[dict, dict] | None:
+        """Final (MS, knee) outputs by name of instant ``index`` if it converged, else None."""
         with h5py.File(self.path, "r") as f:
             g = f["instants"].get(_name(index))
             if g is None or g.attrs["status"] != "converged":
                 return None
-            return np.array([float(g["ms"].attrs[f"F_{m}"]) for m in muscles])
+            return dict(g["ms"].attrs), dict(g["knee"].attrs)
+
+    def converged_forces(self, index: int, muscles: Sequence[str]) -> np.ndarray | None:
+        """Final MS forces of instant ``index`` if it converged, else None."""
+        out = self.converged_outputs(index)
+        return None if out is None else np.array([float(out[0][f"F_{m}"]) for m in muscles])
 
     # --- writing ----------------------------------------------------------------------------------------------
     def write_instant(self, r, pressure_maps: dict[str, np.ndarray] | None = None) -> None:

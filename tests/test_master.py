@@ -145,6 +145,21 @@ def test_failed_attempt_is_retried_from_the_instant_start_with_the_fallback(fmus
         assert m._plan[0][2] is not m._plan[1][2] and m._plan[1][2].omega == 0.3
 
 
+def test_warm_start_from_stored_outputs_repeats_the_uninterrupted_run(fmus, walking):
+    """--resume: a new master warm-started from the outputs of the last converged instant (as the results file
+    stores them) solves the next instant like the master that ran both."""
+    inp = resample(walking, [30.0, 40.0])
+    with CoupledMaster(fmus["ms"], fmus["double"], inp, MasterOptions()) as m:
+        both = m.run(range(2))
+    with CoupledMaster(fmus["ms"], fmus["double"], inp, MasterOptions(), first_index=1) as m:
+        m.warm_start_from(both[0].ms_outputs, both[0].knee_outputs)
+        resumed = m.run_instant(1)
+    assert resumed.converged and resumed.iterations == both[1].iterations
+    # the same converged instant, within what convergence defines it to (the force tolerance)
+    np.testing.assert_allclose(resumed.forces(resumed.knee_muscles), both[1].forces(both[1].knee_muscles),
+                               atol=MasterOptions().force_tolerance)
+
+
 def test_knee_discard_and_iteration_limit(fmus, walking):
     inp = resample(walking, [30.0, 40.0])
     o = MasterOptions(max_iterations=2, moment_tolerance=1e-6, force_tolerance=1e-6, fallbacks=())

@@ -6,7 +6,8 @@ import pytest
 from kneefmu.errors import ConvergenceError, InputError
 from kneefmu.external_loads import grf_application_point, knee_moments_of_loads
 from kneefmu.kinematics import Skeleton
-from kneefmu.knee_model import KneeLoads, KneeModel, N_DOF, BODY_GROUP
+from kneefmu.knee_model import BODY_GROUP, GROUP_DOFS, N_DOF, KneeLoads, KneeModel
+from kneefmu.transforms import skew
 from kneefmu.knee_solver import solve_knee
 from kneefmu.osim import load_osim
 from kneefmu.resources import default_osim_path
@@ -203,6 +204,53 @@ def _scaled_loads(loads, muscle=1.0, grf=1.0, **kw):
                      grf * loads.free_moment, loads.tibia_weight, loads.foot_weight, **kw)
 
 
+def _path_contribution(g, T: float, dT: float, refs: dict, W: dict, J: np.ndarray) -> None:
+    """Reference for the batched assembly: one path of tension T (dT = dT/dL) added to the group wrenches W and the
+    Jacobian J point by point and segment by segment (the mechanics of kneefmu.knee_model's module docstring)."""
+    pts = g.points
+    k = len(pts)
+    groups = [BODY_GROUP[b] for b in g.bodies]
+    uf = g.unit_forces()
+    f = T * uf
+    for i in range(k):
+        gr = groups[i]
+        if gr == "femur":
+            continue
+        arm = pts[i] - refs[gr]
+        W[gr][:3] += np.cross(arm, f[i])
+        W[gr][3:] += f[i]
+    # K = d f / d x (3k x 3k)
+    K = -dT * np.outer(uf.reshape(-1), uf.reshape(-1))
+    d = np.diff(pts, axis=0)
+    ln = np.linalg.norm(d, axis=1)
+    for i in range(k - 1):
+        if g.arc_after[i] or ln[i] < 1e-12:
+            continue
+        u = d[i] / ln[i]
+        P = T * (np.eye(3) - np.outer(u, u)) / ln[i]
+        a, b = 3 * i, 3 * i + 3
+        K[a:a + 3, a:a + 3] -= P
+        K[a:a + 3, b:b + 3] += P
+        K[b:b + 3, a:a + 3] += P
+        K[b:b + 3, b:b + 3] -= P
+    E = np.zeros((N_DOF, 3 * k))
+    G = np.zeros((3 * k, N_DOF))
+    for i in range(k):
+        gr = groups[i]
+        if gr == "femur":
+            continue
+        ith, itr = GROUP_DOFS[gr]
+        arm = pts[i] - refs[gr]
+        sa = skew(arm)
+        E[list(itr), 3 * i:3 * i + 3] = np.eye(3)
+        G[3 * i:3 * i + 3, list(itr)] = np.eye(3)
+        if ith:
+            E[list(ith), 3 * i:3 * i + 3] = sa
+            G[3 * i:3 * i + 3, list(ith)] = -sa
+            J[np.ix_(ith, ith)] += skew(f[i]) @ sa
+    J += E @ K @ G
+
+
 def test_batched_paths_match_per_path_loop(km, loads, sol):
     """The one-pass ligament/muscle assembly gives the same group wrenches and Jacobian as the per-path loop."""
     from kneefmu.knee_model import GROUPS, GROUP_REF_BODY
@@ -217,7 +265,7 @@ def test_batched_paths_match_per_path_loop(km, loads, sol):
     assert any(np.any(g.arc_after) for g, _, _ in paths)  # wrapped paths are part of the comparison
     W, J = {g: np.zeros(6) for g in GROUPS}, np.zeros((N_DOF, N_DOF))
     for g, f, d in paths:
-        km._path_contribution(g, f, d, refs, W, J)
+        _path_contribution(g, f, d, refs, W, J)
     Wg, J30 = np.zeros((5, 6)), np.zeros((30, 30))
     km._paths_batch([p[0] for p in paths], np.array([p[1] for p in paths]), np.array([p[2] for p in paths]),
                     np.array([refs[g] for g in GROUPS]), Wg, J30)

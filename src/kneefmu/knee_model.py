@@ -37,8 +37,8 @@ Assembly of the paths: all ligament bundles in tension and all loaded muscles in
 (:meth:`KneeModel._paths_batch`) over the 5 groups x [dth; dt] (a 30 x 30 matrix, femur rows/columns dropped by the
 map ``_Qall`` to the 21 DOF). The tension stiffness of a path is ``-dT/dL w w^T`` with ``w`` its generalized unit
 force (30-vector); the straight segments add ``T/l (I - u u^T)`` between their end points; the rotation of a moment
-arm adds ``[f]x [arm]x`` on the group's rotation block. Identical to the per-path :meth:`_path_contribution`
-(kept for ``wrap_jacobian="fd"`` and as the reference in the tests).
+arm adds ``[f]x [arm]x`` on the group's rotation block (checked against a per-path loop and against finite
+differences in the tests).
 """
 
 from __future__ import annotations
@@ -357,9 +357,9 @@ class KneeModel:
                      Wg: np.ndarray, J30: np.ndarray | None) -> None:
         """Add paths of tensions ``T`` (``dT`` = dT/dL) to the group wrenches ``Wg`` (5, 6: [M about the reference
         point; F] per group of :data:`GROUPS`) and to ``J30`` (30 x 30: d(group wrench)/d(group motion [dth; dt]),
-        unconstrained; mapped to the 21 DOF by the caller), all paths in one numpy pass. Same mechanics as
-        :meth:`_path_contribution`: ``K = -dT uf uf^T`` over the path points plus ``T/l (I - u u^T)`` per straight
-        segment (tangent points frozen on their wrap body), and the rotation of the moment arms."""
+        unconstrained; mapped to the 21 DOF by the caller; ``None``: wrenches only), all paths in one numpy pass:
+        ``K = -dT uf uf^T`` over the path points plus ``T/l (I - u u^T)`` per straight segment (tangent points
+        frozen on their wrap body), and the rotation of the moment arms."""
         if not geoms:
             return
         npts = np.array([len(g.points) for g in geoms])
@@ -371,7 +371,7 @@ class KneeModel:
         Tp = T[pid]
         f = Tp[:, None] * UF
         Mu = cross_rows(arm, UF)  # moment per unit tension
-        fem = gi == 0  # the femur is fixed: its wrench is not accumulated (as in _path_contribution)
+        fem = gi == 0  # the femur is fixed: its wrench is not accumulated
         np.add.at(Wg, gi[~fem], np.hstack([Tp[:, None] * Mu, f])[~fem])
         if J30 is None:
             return
@@ -405,54 +405,6 @@ class KneeModel:
         np.add.at(J4, (gb, gb), -BbS @ Bb.transpose(0, 2, 1))
         # rotation of the moment arm: d(arm x f)/dth = [f]x [arm]x
         np.add.at(J4[:, :, :3, :3], (gi, gi), _skew_many(f) @ _skew_many(arm))
-
-    def _path_contribution(self, g: PathGeometry, T: float, dT: float, refs: dict[str, np.ndarray],
-                           W: dict[str, np.ndarray], J: np.ndarray | None) -> None:
-        """Add a path of tension T (dT = dT/dL) to the group wrenches W and the Jacobian J."""
-        pts = g.points
-        k = len(pts)
-        groups = [BODY_GROUP[b] for b in g.bodies]
-        uf = g.unit_forces()
-        f = T * uf
-        for i in range(k):
-            gr = groups[i]
-            if gr == "femur":
-                continue
-            arm = pts[i] - refs[gr]
-            W[gr][:3] += np.cross(arm, f[i])
-            W[gr][3:] += f[i]
-        if J is None:
-            return
-        # K = d f / d x (3k x 3k)
-        K = -dT * np.outer(uf.reshape(-1), uf.reshape(-1))
-        d = np.diff(pts, axis=0)
-        ln = np.linalg.norm(d, axis=1)
-        for i in range(k - 1):
-            if g.arc_after[i] or ln[i] < 1e-12:
-                continue
-            u = d[i] / ln[i]
-            P = T * (np.eye(3) - np.outer(u, u)) / ln[i]
-            a, b = 3 * i, 3 * i + 3
-            K[a:a + 3, a:a + 3] -= P
-            K[a:a + 3, b:b + 3] += P
-            K[b:b + 3, a:a + 3] += P
-            K[b:b + 3, b:b + 3] -= P
-        E = np.zeros((N_DOF, 3 * k))
-        G = np.zeros((3 * k, N_DOF))
-        for i in range(k):
-            gr = groups[i]
-            if gr == "femur":
-                continue
-            ith, itr = GROUP_DOFS[gr]
-            arm = pts[i] - refs[gr]
-            sa = skew(arm)
-            E[list(itr), 3 * i:3 * i + 3] = np.eye(3)
-            G[3 * i:3 * i + 3, list(itr)] = np.eye(3)
-            if ith:
-                E[list(ith), 3 * i:3 * i + 3] = sa
-                G[3 * i:3 * i + 3, list(ith)] = -sa
-                J[np.ix_(ith, ith)] += skew(f[i]) @ sa
-        J += E @ K @ G
 
     def _contact_contribution(self, pair: ContactPair, poses, W, J, keep: dict) -> None:
         gc, gt = BODY_GROUP[pair.casting.body], BODY_GROUP[pair.target.body]
@@ -506,7 +458,7 @@ class KneeModel:
             if Fl[i] == 0.0 and dFl[i] == 0.0:
                 continue
             if jacobian and self.wrap_jacobian == "fd" and bool(np.any(gg.arc_after)):
-                self._path_contribution(gg, Fl[i], dFl[i], refs, W, None)
+                self._paths_batch([gg], Fl[i:i + 1], dFl[i:i + 1], refs_arr, Wg, None)
                 J += self._fd_path_jacobian(self.ligaments[i], s, q)
             else:
                 batch.append(gg)
@@ -572,14 +524,11 @@ class KneeModel:
                 dx[c] = sgn * h
                 s2 = s.moved(dx)
                 poses = self.poses(s2)
-                refs = {gname: poses[GROUP_REF_BODY[gname]].p for gname in GROUPS}
+                refs = np.array([poses[GROUP_REF_BODY[gname]].p for gname in GROUPS])
                 gg = bundle.path.evaluate(poses, q)
                 F, dF = bundle.force(gg.length)
-                W = {gname: np.zeros(6) for gname in GROUPS}
-                rr = np.zeros(N_DOF)
-                self._path_contribution(gg, F, dF, refs, W, None)
-                for gname in GROUPS[1:]:
-                    rr += self._Q[gname].T @ W[gname]
-                rs.append(rr)
+                Wg = np.zeros((len(GROUPS), 6))
+                self._paths_batch([gg], np.array([F]), np.array([dF]), refs, Wg, None)
+                rs.append(sum(self._Q[gname].T @ Wg[k] for k, gname in enumerate(GROUPS) if k))
             Jb[:, c] = (rs[0] - rs[1]) / (2 * h)
         return Jb

@@ -610,10 +610,9 @@ class CoupledMaster:
         insertions and secondary pose of a knee solve of this instant)."""
         o = self.options
         ms_state, knee_state = states
-        res, t_end, clock = self._begin_instant(j, pct)
+        res, t_end, clock, stall = self._begin_instant(j, pct)
         pct = res.pct
-        U_hist, dF_hist, Fin_hist, Fout_hist = [], [], [], []
-        stall = _StallWatch(o)
+        U_hist, dF_hist, Fin_hist, Fout_hist = hist = [], [], [], []
         row = self._row(j)
         m = np.array(row["moments"][3:6], dtype=float) if self.previous_demand is None else self.previous_demand
         kout = self.previous_knee_out
@@ -662,7 +661,7 @@ class CoupledMaster:
             else:
                 res.reason = self._not_converged(res)
         finally:
-            self._finish(res, U_hist, dF_hist, Fin_hist, Fout_hist, clock)
+            self._finish(res, hist, clock)
         res.demand = m
         return res
 
@@ -705,16 +704,17 @@ class CoupledMaster:
         return kout, U, M_mus
 
     def _begin_instant(self, j: int, pct: float | None):
-        """Start an attempt at instant ``j``: a failed-until-proven result, the end of its communication interval
-        and the clocks; the acceleration history is reset."""
+        """Start an attempt at instant ``j``: a failed-until-proven result, the end of its communication interval,
+        the clocks and the stall watch; the acceleration history is reset."""
         pct = float(self.inputs.pct[j] if pct is None else pct)
         res = InstantResult(index=j, pct=pct, status="failed", knee_muscles=self.knee_muscles)
         clock = (time.perf_counter(), self.knee.step_time, self.ms.step_time)
         self.accelerator.new_instant()
-        return res, instant_time(j) + 1.0, clock
+        return res, instant_time(j) + 1.0, clock, _StallWatch(self.options)
 
-    def _finish(self, res, U_hist, dF_hist, Fin_hist, Fout_hist, clock) -> None:
-        """End of an attempt ``res``: store the histories and timings."""
+    def _finish(self, res, hist, clock) -> None:
+        """End of an attempt ``res``: store the histories (U, dF, F_in, F_out) and timings."""
+        U_hist, dF_hist, Fin_hist, Fout_hist = hist
         wall0, knee_t0, ms_t0 = clock
         res.U_history = np.array(U_hist).reshape(-1, 3)
         res.force_change_history = np.array(dF_hist)
@@ -728,10 +728,9 @@ class CoupledMaster:
     def _run_instant_forces(self, j: int, pct: float | None, states) -> InstantResult:
         o = self.options
         ms_state, knee_state = states
-        res, t_end, clock = self._begin_instant(j, pct)
+        res, t_end, clock, stall = self._begin_instant(j, pct)
         pct = res.pct
-        U_hist, dF_hist, Fin_hist, Fout_hist = [], [], [], []
-        stall = _StallWatch(o)
+        U_hist, dF_hist, Fin_hist, Fout_hist = hist = [], [], [], []
         try:
             F = self.previous_forces
             if F is None:
@@ -773,7 +772,7 @@ class CoupledMaster:
             else:
                 res.reason = self._not_converged(res)
         finally:
-            self._finish(res, U_hist, dF_hist, Fin_hist, Fout_hist, clock)
+            self._finish(res, hist, clock)
         return res
 
     def _warm_start_next(self, res: InstantResult, t_end: float) -> None:

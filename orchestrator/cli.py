@@ -15,12 +15,12 @@ from typing import Sequence
 import numpy as np
 
 from kneefmu.errors import InputError, KneefmuError, ModelError
-from kneefmu.resources import gait_input_path
+from kneefmu.resources import MUSCLE_SETS, gait_input_path
 from kneefmu.stance_inputs import (ANGLES, DEFAULT_MASS_KG, GRAVITY, GRF, MOMENTS, StanceInputs, load_stance_csv,
                                    resample, scale_to_mass)
 
 from .acceleration import METHODS, method_settings
-from .master import (DEFAULT_ANKLE_RESERVE, DEFAULT_FALLBACKS, DEFAULT_FORCE_TOLERANCE, DEFAULT_METHOD, INTERFACES,
+from .master import (DEFAULT_ANKLE_RESERVES, DEFAULT_FALLBACKS, DEFAULT_FORCE_TOLERANCE, DEFAULT_METHOD, INTERFACES,
                      KNEE_FMU_NAME, MS_FMU_NAME, CoupledMaster, MasterOptions, ensure_fmus)
 
 DEFAULTS = MasterOptions()
@@ -122,8 +122,9 @@ def cmd_run(args) -> int:
                             max_iterations=args.max_iterations, method=args.method, method_settings=settings,
                             stop_on_failure=args.stop_on_failure, interface=args.interface,
                             contact_law=None if args.contact_law is None else {"osim": 0, "linear": 1, "nonlinear": 2}[
-                                args.contact_law], ankle_reserve=args.ankle_reserve,
-                            free_rotations=args.free_rotations, fallbacks=parse_fallbacks(args.fallbacks))
+                                args.contact_law], ankle_reserve=args.ankle_reserve, muscle_set=args.muscle_set,
+                            free_rotations=False if args.prescribed_rotations else None, fallbacks=parse_fallbacks(args.fallbacks),
+                            grf_point=args.grf_point, inertia=not args.quasi_static)
     options.validate()
     out = Path(args.out) if args.out else Path("results") / f"{ACTIVITIES[args.activity]}_{args.method}.h5"
     fmus = {}
@@ -179,7 +180,7 @@ def cmd_run(args) -> int:
     wall = time.perf_counter() - t0
     status = rf.finished() if rf is not None else done
     n_ok = sum(1 for s in status.values() if s == "converged")
-    print(summary_text(out, results, status, run_inputs.n, wall, run_inputs.body_mass_kg), flush=True)
+    print(summary_text(out, results, status, run_inputs.n, wall, run_inputs.body_mass_kg, options), flush=True)
     if not args.no_report and n_ok:
         from .report import make_report
 
@@ -189,12 +190,16 @@ def cmd_run(args) -> int:
     return 0 if n_ok == run_inputs.n else 1
 
 
-def summary_text(out, results, status, n_total, wall, body_mass) -> str:
+def summary_text(out, results, status, n_total, wall, body_mass, options: MasterOptions | None = None) -> str:
     n_ok = sum(1 for s in status.values() if s == "converged")
     n_fail = sum(1 for s in status.values() if s != "converged")
     its = [r.iterations for r in results]
     lines = [f"summary: {n_ok}/{n_total} instants converged, {n_fail} failed, {n_total - len(status)} not run; "
              f"results in {out}"]
+    if options is not None:
+        n_mus = next((sum(k.startswith("F_") for k in r.ms_outputs) for r in results if r.ms_outputs), 0)
+        lines.append(f"  MS muscle set: {options.muscle_set}" + (f" ({n_mus} muscles)" if n_mus else "")
+                     + f", ankle-dorsiflexion reserve {options.ankle_reserve:g} N·m")
     if results:
         lines.append(f"  this session: {len(results)} instants, knee solves {sum(its)} (mean {np.mean(its):.1f}, "
                      f"max {max(its)}), wall time {wall:.1f} s")
@@ -213,6 +218,17 @@ def summary_text(out, results, status, n_total, wall, body_mass) -> str:
     if peaks:
         top = sorted(peaks.items(), key=lambda kv: -kv[1])[:6]
         lines.append("  peaks: " + ", ".join(f"{k} {v / bw:.2f} BW" for k, v in top))
+    # TF: femoral cartilage on tibial cartilage only vs the total tibial load (+ meniscus), per side and both
+    tf_peaks = []
+    for side, cart, tib in (("medial", "tf_med_F", "tib_med_F"), ("lateral", "tf_lat_F", "tib_lat_F"),
+                            ("both", "tf_F", "tib_F")):
+        v = [(r.knee_outputs.get(cart, np.nan), r.knee_outputs[tib]) for r in results
+             if r.converged and tib in r.knee_outputs]
+        if v:
+            a, b = (np.nanmax(x) if np.isfinite(x).any() else np.nan for x in np.array(v).T)
+            tf_peaks.append(f"{side} {a / bw:.2f} / {b / bw:.2f} BW")
+    if tf_peaks:
+        lines.append("  TF peaks, cartilage only / total tibial load (+ meniscus): " + ", ".join(tf_peaks))
     retried = [r for r in results if r.retried]
     if retried:
         lines.append("  converged on a retry: " + ", ".join(f"{r.pct:g} % ({r.strategy})" for r in retried))
@@ -247,6 +263,17 @@ def cmd_report(args) -> int:
         if not pressure_at or any(not (0.0 <= v <= 100.0) for v in pressure_at):
             raise InputError(f"'{args.pressure_at}'", column="--pressure-at", allowed="% stance values in 0..100")
     files, table = make_report(args.results, out, pressure_at=pressure_at)
+    print(table)
+    for f in files:
+        print(f"wrote {f}")
+    return 0
+
+
+def cmd_validate(args) -> int:
+    from .validation import make_validation
+
+    out = Path(args.out) if args.out else report_dir_of(Path(args.results))
+    files, table = make_validation(args.results, out)
     print(table)
     for f in files:
         print(f"wrote {f}")
@@ -358,18 +385,29 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-iterations", type=int, default=DEFAULTS.max_iterations, metavar="N",
                    help="knee solves allowed per attempt at an instant before the attempt fails (default "
                         f"{DEFAULTS.max_iterations})")
-    r.add_argument("--ankle-reserve", type=float, default=DEFAULT_ANKLE_RESERVE, metavar="N·m",
+    r.add_argument("--muscle-set", choices=list(MUSCLE_SETS), default=DEFAULTS.muscle_set,
+                   help="muscles of the MS unit: 34 (the source study's, models/ms/muscles_34.csv; no ankle "
+                        "dorsiflexor) or extended (the 34 + the smith2019 ankle and foot muscles, tibialis anterior "
+                        f"included; models/ms/muscles_extended.csv); default {DEFAULTS.muscle_set}")
+    r.add_argument("--ankle-reserve", type=float, default=None, metavar="N·m",
                    help="capacity of the explicit ankle-dorsiflexion reserve actuator of the MS unit (the 34 muscles "
-                        f"have no dorsiflexor; its moment is recorded per instant); 0 = none (default "
-                        f"{DEFAULT_ANKLE_RESERVE:g} N·m)")
-    r.add_argument("--free-rotations", action="store_true",
-                   help="let the knee unit solve knee ab/adduction and rotation (zero unbalanced moments; the input "
-                        "values are starting points) instead of prescribing them; flexion stays prescribed and the "
-                        "MS unit's knee_add/knee_rot equations are released (the joint carries those moments)")
+                        "have no dorsiflexor; its moment is recorded per instant); 0 = none (default: "
+                        + ", ".join(f"{v:g} N·m with --muscle-set {k}" for k, v in DEFAULT_ANKLE_RESERVES.items())
+                        + ")")
+    r.add_argument("--prescribed-rotations", action="store_true",
+                   help="prescribe knee ab/adduction and rotation from the inputs (the source method; the muscles then "
+                        "balance all three knee moments) instead of the default: the knee unit solves them from its "
+                        "own equilibrium (flexion prescribed, the MS unit's knee_add/knee_rot equations released)")
     r.add_argument("--fallbacks", default=",".join(DEFAULT_FALLBACKS), metavar="LIST",
                    help="retries of an instant that fails with --method, in order, each from the instant's start: an "
-                        f"acceleration method ({', '.join(METHODS)}) or free-rotations (--free-rotations for that "
-                        f"instant only); 'none' = no retry (default {','.join(DEFAULT_FALLBACKS)})")
+                        f"acceleration method ({', '.join(METHODS)}) or free-rotations (the knee's own "
+                        f"rotations for that instant, with --prescribed-rotations); 'none' = no retry (default {','.join(DEFAULT_FALLBACKS)})")
+    r.add_argument("--grf-point", choices=["measured", "fitted"],
+                   help="where the knee unit applies the GRF: the measured centre of pressure with the measured free "
+                        "moment, or the sole point that reproduces the input's net knee moments (the source method, "
+                        "for inputs without a COP); default: measured when the inputs have a COP")
+    r.add_argument("--quasi-static", action="store_true",
+                   help="leave out the inertial loads of the leg below the knee (leg_inertial_* input columns)")
     r.add_argument("--contact-law", choices=["osim", "linear", "nonlinear"],
                    help="knee contact law: osim (as the .osim says), linear, nonlinear (default: the FMU's)")
     r.add_argument("--out", metavar="FILE.h5", help="results file (default results/<activity>_<method>.h5)")
@@ -393,6 +431,14 @@ def build_parser() -> argparse.ArgumentParser:
                      "(nearest converged instant with maps; default: peak TF and peak PF force instants + 25/50/75 "
                      "%% when present)")
     rep.set_defaults(func=cmd_report)
+
+    val = sub.add_parser("validate", help="compare a run with in-vivo knee loads and COMAK (table + figures)",
+                         description="Peak tibial loads, medial share, muscle-group and ligament forces of a "
+                                     "results file against models/validation/ (docs/validation.md): prints the "
+                                     "table, writes validation.csv and validation_*.png.")
+    val.add_argument("results", help="results .h5 file")
+    val.add_argument("--out", metavar="DIR", help="output folder (default <results>_report/)")
+    val.set_defaults(func=cmd_validate)
 
     ex = sub.add_parser("export", help="time series of every output as CSV or OpenSim .sto; --vtk: pressure maps for ParaView")
     ex.add_argument("results", help="results .h5 file")

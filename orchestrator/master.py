@@ -54,8 +54,10 @@ from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import FMU2Slave
 
 from kneefmu.errors import InputError, ModelError
+from kneefmu.resources import DEFAULT_MUSCLE_SET, MUSCLE_SETS
 from kneefmu_fmus.host import close_log, open_log, process_callbacks
-from kneefmu.stance_inputs import ANGLES, PELVIS, StanceInputs
+from kneefmu.external_loads import GRF_POINT_MODES
+from kneefmu.stance_inputs import ANGLES, LEG_INERTIA, PELVIS, PELVIS_TRANSLATIONS, StanceInputs
 
 from .acceleration import METHODS, Accelerator, make_accelerator, method_settings
 
@@ -75,11 +77,15 @@ MAX_BACKTRACKS = 4  # per instant: halvings of an MS demand the muscles cannot b
 DEFAULT_METHOD = "fixed-point"
 DEFAULT_FORCE_TOLERANCE = 10.0  # N (1.6 % BW at 61.9 kg); the MS moment band of 0.1 N·m alone leaves ~10 N of play
 DEFAULT_ANKLE_RESERVE = 15.0  # N·m; see docs/method.md (the 34 muscles have no ankle dorsiflexor)
+#: default ankle-dorsiflexion reserve per MS muscle set (N·m): the extended set has dorsiflexors and needs none
+DEFAULT_ANKLE_RESERVES = {"34": DEFAULT_ANKLE_RESERVE, "extended": 0.0}
 FREE_ROTATIONS = "free-rotations"  # retry strategy: the knee unit solves ab/adduction and rotation
 #: retries of an instant that failed with the main method: constant relaxation (slow but steady where the
 #: quasi-Newton model is misled by the optimiser's active-set changes), then free secondary rotations (for
 #: prescribed ab/adduction and rotation that the muscles cannot balance); see docs/method.md
-DEFAULT_FALLBACKS = ("relaxation", FREE_ROTATIONS)
+#: retry strategy: knee ab/adduction and rotation prescribed from the inputs (when the main mode frees them)
+PRESCRIBED_ROTATIONS = "prescribed-rotations"
+DEFAULT_FALLBACKS = ("relaxation", FREE_ROTATIONS, PRESCRIBED_ROTATIONS)
 SLAVE_SCRIPTS = {MS_FMU_NAME: "kneefmu_ms_slave.py", KNEE_FMU_NAME: "kneefmu_knee_slave.py"}
 FMI_STATUS = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
 
@@ -264,9 +270,17 @@ class MasterOptions:
     knee_max_iterations: int | None = None
     ms_moment_tolerance: float | None = None
     sigma_max: float | None = None
-    free_rotations: bool = False             #: knee FMU solves knee ab/adduction and rotation (flexion prescribed)
-    ankle_reserve: float = DEFAULT_ANKLE_RESERVE  #: N·m capacity of the MS unit's ankle-dorsiflexion reserve (0 = none)
+    #: the knee FMU solves knee ab/adduction and rotation (flexion prescribed) and the MS unit's knee_add/knee_rot rows
+    #: are released; False: prescribed (the source method); None (default): free when both FMUs can switch
+    free_rotations: bool | None = None
+    muscle_set: str = DEFAULT_MUSCLE_SET     #: MS FMU muscle set: "34" or "extended" (+ ankle and foot muscles)
+    #: N·m capacity of the MS unit's ankle-dorsiflexion reserve (0 = none); None = the muscle set's default
+    #: (DEFAULT_ANKLE_RESERVES: 15 N·m for "34", 0 for "extended"), filled in by validate()
+    ankle_reserve: float | None = None
     fallbacks: tuple[str, ...] = DEFAULT_FALLBACKS  #: retries of a failed instant, in order (methods, free-rotations)
+    grf_point: str | None = None             #: "measured" COP, "fitted" to the net knee moments; None: measured
+    #: when the inputs have a COP, else fitted
+    inertia: bool = True                     #: apply the inputs' leg inertial loads (False: quasi-static knee)
 
     def validate(self) -> None:
         if not (self.moment_tolerance > 0 and np.isfinite(self.moment_tolerance)):
@@ -283,10 +297,18 @@ class MasterOptions:
         if self.interface not in INTERFACES:
             raise InputError(f"interface {self.interface!r}", column="interface", allowed=", ".join(INTERFACES))
         self.fallbacks = tuple(self.fallbacks)
+        if self.grf_point not in (None, *GRF_POINT_MODES):
+            raise InputError(f"grf point {self.grf_point!r}", column="grf_point", allowed=", ".join(GRF_POINT_MODES))
+        if self.muscle_set not in MUSCLE_SETS:
+            raise InputError(f"muscle set {self.muscle_set!r}", column="muscle_set", allowed=", ".join(MUSCLE_SETS))
+        if self.ankle_reserve is None:
+            self.ankle_reserve = DEFAULT_ANKLE_RESERVES.get(self.muscle_set, 0.0)
+        if not (np.isfinite(self.ankle_reserve) and self.ankle_reserve >= 0):
+            raise InputError(f"ankle reserve {self.ankle_reserve}", column="ankle_reserve", allowed=">= 0 N·m")
         for fb in self.fallbacks:
-            if fb != FREE_ROTATIONS and fb not in METHODS:
+            if fb not in (FREE_ROTATIONS, PRESCRIBED_ROTATIONS) and fb not in METHODS:
                 raise InputError(f"fallback {fb!r}", column="fallbacks",
-                                 allowed=", ".join([*METHODS, FREE_ROTATIONS]))
+                                 allowed=", ".join([*METHODS, FREE_ROTATIONS, PRESCRIBED_ROTATIONS]))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -412,7 +434,16 @@ class CoupledMaster:
                              column="normalised")
         self.progress = progress
         o = self.options
-        self.free_rotations = o.free_rotations  # of the attempt being run (a retry may free them for one instant)
+        md_vars = [{v.name: v for v in read_model_description(str(f)).modelVariables} for f in (ms_fmu, knee_fmu)]
+        switchable = all(name in mv and mv[name].variability == "tunable"
+                         for mv, name in zip(md_vars, ("balance_knee_secondary", "free_secondary_rotations")))
+        if o.free_rotations and not switchable:
+            raise InputError("free secondary rotations need a knee FMU with a tunable free_secondary_rotations and "
+                             "an MS FMU with a tunable balance_knee_secondary", column="free_rotations",
+                             allowed="False (prescribed rotations) with these FMUs")
+        #: main mode of every instant: free rotations unless prescribed (or the FMUs cannot switch)
+        self.main_free_rotations = switchable if o.free_rotations is None else bool(o.free_rotations)
+        self.free_rotations = self.main_free_rotations  # of the attempt being run (a retry may free them)
         t0 = instant_time(first_index)
         ms_par = {}
         if o.sigma_max is not None:
@@ -423,7 +454,9 @@ class CoupledMaster:
             ms_par["body_mass"] = float(inputs.body_mass_kg)
         if o.ankle_reserve:
             ms_par["ankle_dorsiflexion_reserve"] = float(o.ankle_reserve)
-        if o.free_rotations:  # the knee carries its ab/adduction and rotation moments: release those MS rows
+        if o.muscle_set != DEFAULT_MUSCLE_SET:  # (an MS FMU of an older build has only the default set)
+            ms_par["muscle_set"] = o.muscle_set
+        if self.free_rotations:  # the knee carries its ab/adduction and rotation moments: release those MS rows
             ms_par["balance_knee_secondary"] = False
         self.ms = FmuInstance(ms_fmu, "ms", start_time=t0, parameters=ms_par)
         try:
@@ -434,8 +467,14 @@ class CoupledMaster:
                 val = getattr(o, key)
                 if val is not None:
                     knee_par[var] = val
-            if o.free_rotations:
+            if self.free_rotations:
                 knee_par["free_secondary_rotations"] = True
+            self.grf_point = o.grf_point or ("measured" if inputs.cop is not None else "fitted")
+            if self.grf_point == "measured" and inputs.cop is None:
+                raise InputError("the measured GRF point needs inputs with a centre of pressure (cop_r_p* columns)",
+                                 column="grf_point", allowed="fitted")
+            if "grf_point" in md_vars[1]:
+                knee_par["grf_point"] = GRF_POINT_MODES.index(self.grf_point)
             self.knee = FmuInstance(knee_fmu, "knee", start_time=t0, parameters=knee_par)
             self._pressure_dir = None
             if "pressure_output_dir" in self.knee.vars:  # per-triangle pressure maps come through files
@@ -454,9 +493,18 @@ class CoupledMaster:
     # --- interface discovery ---------------------------------------------------------------------------------
     def _discover(self) -> None:
         ms, knee = self.ms, self.knee
-        ms_F = [n[2:] for n in ms.names("output", ("Real",)) if n.startswith("F_")]
+        all_F = [n[2:] for n in ms.names("output", ("Real",)) if n.startswith("F_")]
+        ms_F = all_F
+        if "active_muscles" in ms.vars:  # the FMU declares outputs for every shipped set; keep the chosen set's
+            active = set(ms.get_string("active_muscles").split())
+            if not active:
+                raise ModelError(f"{ms.model_name} has no active muscles: {ms.get_string('last_error')}")
+            if not active <= set(all_F):
+                raise ModelError(f"{ms.model_name}: active muscles without an F_ output: "
+                                 f"{sorted(active - set(all_F))}")
+            ms_F = [m for m in all_F if m in active]
         knee_F = [n[2:] for n in knee.names("input", ("Real",)) if n.startswith("F_")]
-        self.muscles = tuple(ms_F)                                   # all MS muscles
+        self.muscles = tuple(ms_F)                                   # the MS muscles (of the chosen set)
         self.knee_muscles = tuple(m for m in knee_F if m in ms_F)    # the interface (knee input order)
         missing = [m for m in knee_F if m not in ms_F]
         if missing or not self.knee_muscles:
@@ -470,7 +518,8 @@ class CoupledMaster:
         self.ins_names = [n for n in ms_in if n.startswith("ins_") and n in knee_out]
         self.secondary_names = [n for n in ms_in if n.startswith("q_") and n[2:] not in ANGLES and n in knee_out]
         self.knee_outputs = knee.names("output")
-        self.ms_outputs = ms.names("output")
+        unused = {stem + m for m in all_F if m not in ms_F for stem in ("F_", "a_", "Fbw_")}
+        self.ms_outputs = [n for n in ms.names("output") if n not in unused]  # without the muscles outside the set
         lo_hi = np.array([knee.bounds("F_" + m) for m in self.knee_muscles])
         self.f_lo = np.maximum(lo_hi[:, 0], 0.0)
         self.f_hi = lo_hi[:, 1]
@@ -498,6 +547,15 @@ class CoupledMaster:
                     vals[f"q_{c}"] = float(v)
         for c, v in zip(("GRF_x", "GRF_y", "GRF_z"), row["grf"]):
             vals[c] = float(v)
+        inp = self.inputs
+        if inp.pelvis_translations is not None:
+            vals.update({f"q_{c}": float(v) for c, v in zip(PELVIS_TRANSLATIONS, inp.pelvis_translations[j])})
+        if inp.cop is not None:
+            vals.update({c: float(v) for c, v in zip(("COP_x", "COP_y", "COP_z"), inp.cop[j])})
+            vals["T_free_y"] = float(inp.free_moment[j]) if inp.free_moment is not None else 0.0
+        if inp.leg_inertia is not None and self.options.inertia:
+            vals.update({c: float(v) for c, v in zip(LEG_INERTIA, inp.leg_inertia[j])})
+        vals = {k: v for k, v in vals.items() if k in knee_in}
         for d in KNEE_DOFS:
             vals[f"M_id_{d}"] = float(row["moments"][ANGLES.index(d)])
         if self.can_free_rotations:  # every step says the mode: a restored FMU state holds the one it was saved in
@@ -538,11 +596,14 @@ class CoupledMaster:
         never mix."""
         o = self.options
         omega = o.method_settings.get("omega", o.method_settings.get("omega0"))
-        plan = [(o.method, o.free_rotations, make_accelerator(o.method, **o.method_settings))]
+        plan = [(o.method, self.main_free_rotations, make_accelerator(o.method, **o.method_settings))]
         for fb in o.fallbacks:
-            if fb == FREE_ROTATIONS and not self.can_free_rotations:
+            if fb in (FREE_ROTATIONS, PRESCRIBED_ROTATIONS) and not self.can_free_rotations:
                 continue
-            method, free = (o.method, True) if fb == FREE_ROTATIONS else (fb, o.free_rotations)
+            if fb in (FREE_ROTATIONS, PRESCRIBED_ROTATIONS):
+                method, free = o.method, fb == FREE_ROTATIONS
+            else:
+                method, free = fb, self.main_free_rotations
             if (method, free) in [(p[0], p[1]) for p in plan]:
                 continue
             settings = o.method_settings if method == o.method else method_settings(method, omega)
@@ -584,7 +645,7 @@ class CoupledMaster:
                  ) -> InstantResult:
         """One attempt at instant ``j`` from the saved FMU ``states`` with accelerator ``acc`` (of ``method``),
         knee ab/adduction and rotation free or not (FMU parameters switched for the attempt and back after)."""
-        main = self.options.free_rotations
+        main = self.main_free_rotations
         self.accelerator = acc
         if free != main:
             self._set_free_rotations(free)

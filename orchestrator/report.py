@@ -6,14 +6,20 @@ Figures (x = % stance; forces in body weights, BW = body mass x 9.80665 N):
 * ``groups.png``          quadriceps (recfem + vasti), hamstrings (bflh, bfsh, semimem, semiten), gastrocnemii,
                           patellar tendon, ACL and PF contact (knee outputs, found by name: ``lig_*`` containing
                           'pt'/'patellar' resp. 'acl', ``pf_F``);
-* ``contact.png``         TF medial / lateral (``tf_med_F``, ``tf_lat_F``) and PF (``pf_F``) contact forces;
+* ``contact.png``         TF medial / lateral / both cartilage-on-cartilage contact (``tf_med_F``, ``tf_lat_F``,
+                          ``tf_F``; solid), the total tibial load of each side and of both (femoral cartilage +
+                          meniscus on the tibia: ``tib_med_F``, ``tib_lat_F``, ``tib_F``; dashed, same colour) and
+                          PF (``pf_F``) contact forces; the same rows in the peaks table ("TF medial contact" =
+                          cartilage only, "TF medial tibial total" = with the meniscus);
 * ``convergence.png``     max |U| and max |ΔF| per iteration, one line per instant (log scale);
 * ``pressure_tibia_<pct>.png``, ``pressure_patella_<pct>.png``: contact pressure maps (MPa) of the tibial plateau
   seen from above and of the patellar cartilage seen from posterior (:func:`pressure_maps.plot_pressure_map`) at
   chosen instants (default: the instants of peak TF and of peak PF contact force, plus 25, 50 and 75 % stance when
   the file has them; ``pressure_at`` = % stance values, each replaced by the nearest converged instant with pressure
   maps, noted in the table). One colour scale per surface across the chosen instants. ``<pct>`` is printed with
-  ``%g`` (``25``, ``12.5``).
+  ``%g`` (``25``, ``12.5``);
+* ``validation.csv``, ``validation_*.png``: the comparison with in-vivo knee loads and COMAK
+  (:mod:`kneefmu_orchestrator.validation`; a file it cannot validate gets a note in the table instead).
 
 Quantities a results file does not hold (e.g. a knee FMU without contact outputs, or no pressure maps) are left out
 and listed in the table. Failed instants are blank (NaN) in the curves and have no pressure figures.
@@ -33,7 +39,10 @@ from .results import InstantRecord, Results, load_results
 QUADRICEPS = ("recfem_r", "vasint_r", "vaslat_r", "vasmed_r")
 HAMSTRINGS = ("bflh_r", "bfsh_r", "semimem_r", "semiten_r")
 GASTROCNEMII = ("gaslat_r", "gasmed_r")
-CONTACT = {"TF medial": "tf_med_F", "TF lateral": "tf_lat_F", "PF": "pf_F"}
+#: contact forces; the TF ones are femoral cartilage on tibial cartilage only
+CONTACT = {"TF medial": "tf_med_F", "TF lateral": "tf_lat_F", "TF": "tf_F", "PF": "pf_F"}
+#: total tibial load (femoral cartilage + meniscus on the tibia; KneeSolution.tibial), next to the cartilage-only TF
+TIBIAL = {"TF medial": "tib_med_F", "TF lateral": "tib_lat_F", "TF": "tib_F"}
 
 
 def _save(fig, path: Path) -> Path:
@@ -74,9 +83,12 @@ def quantities(res: Results) -> dict[str, np.ndarray]:
         name = _find_ligament(res, keys)
         if name:
             q[label] = _masked(res, name) / bw
+    knee = res.output_names("knee")
     for label, name in CONTACT.items():
-        if name in res.output_names("knee"):
+        if name in knee:
             q[f"{label} contact"] = _masked(res, name) / bw
+        if label in TIBIAL and TIBIAL[label] in knee:
+            q[f"{label} tibial total"] = _masked(res, TIBIAL[label]) / bw
     return q
 
 
@@ -89,13 +101,17 @@ def summary_table(res: Results, q: dict[str, np.ndarray]) -> tuple[list[list[str
             continue
         i = int(np.nanargmax(v))
         rows.append([label, f"{v[i]:.3f}", f"{pct[i]:g}"])
-    missing = [lab for lab in ("patellar tendon", "ACL", "TF medial contact", "TF lateral contact", "PF contact")
+    missing = [lab for lab in ("patellar tendon", "ACL", "TF medial contact", "TF lateral contact", "TF contact",
+                               "PF contact", "TF medial tibial total", "TF lateral tibial total", "TF tibial total")
                if lab not in q]
     its = np.array([r.iterations for r in res.instants])
     wall = np.array([float(r.attrs.get("time_wall", np.nan)) for r in res.instants])
     knee_t = np.array([float(r.attrs.get("time_knee", np.nan)) for r in res.instants])
     n_ok = sum(r.status == "converged" for r in res.instants)
-    rows += [["instants converged", f"{n_ok}", f"of {len(res.instants)}"],
+    reserve = res.options.get("ankle_reserve")
+    rows += [["MS muscle set", str(res.options.get("muscle_set", "34")),  # files before the option: the 34 only
+              "" if reserve is None else f"ankle reserve {reserve:g} N·m"],
+             ["instants converged", f"{n_ok}", f"of {len(res.instants)}"],
              ["knee solves per instant (mean)", f"{its.mean():.2f}" if its.size else "nan", ""],
              ["knee solves per instant (max)", f"{its.max()}" if its.size else "nan", ""],
              ["wall time total (s)", f"{np.nansum(wall):.2f}", ""],
@@ -251,15 +267,22 @@ def make_report(results_path: str | Path, out_dir: str | Path, pressure_at: Sequ
 
     fig, ax = plt.subplots(figsize=(9, 5.5))
     any_contact = False
-    for label in CONTACT:
+    colours = {"TF medial": "C0", "TF lateral": "C1", "TF": "C2", "PF": "C3"}
+    for label, colour in colours.items():
+        shown = "TF both sides" if label == "TF" else label
         if f"{label} contact" in q:
-            ax.plot(pct, q[f"{label} contact"], marker="o", ms=3, label=label)
+            ax.plot(pct, q[f"{label} contact"], marker="o", ms=3, color=colour,
+                    label=f"{shown}, cartilage only" if label in TIBIAL else shown)
+            any_contact = True
+        if f"{label} tibial total" in q:
+            ax.plot(pct, q[f"{label} tibial total"], marker="s", ms=3, ls="--", color=colour,
+                    label=f"{shown}, total tibial load (+ meniscus)")
             any_contact = True
     if not any_contact:
         ax.text(0.5, 0.5, "no contact outputs in this results file", ha="center", transform=ax.transAxes)
     ax.set(xlabel="% stance", ylabel="contact force (BW)", title=f"Tibiofemoral and patellofemoral contact\n{title}")
     if any_contact:
-        ax.legend()
+        ax.legend(fontsize=8, framealpha=0.7)
     ax.grid(alpha=0.3)
     files.append(_save(fig, out / "contact.png"))
 
@@ -300,4 +323,14 @@ def make_report(results_path: str | Path, out_dir: str | Path, pressure_at: Sequ
     csv = out / "summary.csv"
     csv.write_text("\n".join(",".join(r) for r in rows) + "\n")
     files.append(csv)
+
+    from .validation import make_validation   # validation.csv + figures against in-vivo data and COMAK
+
+    try:
+        vfiles, vtext = make_validation(results_path, out)
+        files += vfiles
+        met = next((ln for ln in vtext.splitlines() if ln.startswith("goals met")), "")
+        text += f"\nvalidation: {met} (validation.csv and validation_*.png; kneefmu validate prints the table)"
+    except InputError as exc:
+        text += f"\nvalidation: not written ({exc})"
     return files, text

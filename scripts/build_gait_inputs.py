@@ -3,10 +3,10 @@
 Usage:  python scripts/build_gait_inputs.py [--shared PATH_TO_shared/data]
 
 1. models/gait/level_walking_stance.csv — right stance of trial overground_17 (heel strike 1.2630 s, toe off
-   1.9415 s), 101 points, rebuilt from overground_17_ik.mot (angles, knee translations),
-   walking_inverse_dynamics.sto (moments) and overground_17_grf.mot (plate 2 = calcn_r per
-   overground_17_ext_loads.xml: force, COP, free moment; 10 ms moving average). Body mass = total mass of
-   models/smith2019/smith2019.osim (62.2 kg, the model the ID was run on).
+   1.9415 s), 101 points, rebuilt from overground_17_ik.mot (angles, knee and pelvis translations, 6 Hz low-pass)
+   and overground_17_grf.mot (plate 2 = calcn_r per overground_17_ext_loads.xml: force, COP, free moment; 10 ms
+   moving average); net joint moments and the leg inertial loads from kneefmu.inverse_dynamics on
+   models/smith2019/smith2019.osim (body mass = its total mass, 62.2 kg).
 2. models/gait/stair_ascent_stance.csv — an APPROXIMATION: the level-walking curves, normalised per kg
    (moments) and per body weight (GRF), passed through the sourced stair-ascent keypoints listed in
    STAIR_KEYPOINTS below (kneefmu.stance_inputs.reconstruct_curve), then scaled to 61.9 kg. Every column
@@ -36,6 +36,7 @@ from kneefmu.stance_inputs import (ANGLES, GRF, MOMENTS, PELVIS, DEFAULT_MASS_KG
 
 OUT = ROOT / "models" / "gait"
 HEEL_STRIKE, TOE_OFF = 1.2630, 1.9415
+IK_CUTOFF_HZ = 6.0  # low-pass of the IK before differentiation (Winter's usual figure for walking kinematics)
 OPENSIM_FILES = ("overground_17_ik.mot", "walking_inverse_dynamics.sto", "overground_17_grf.mot",
                  "overground_17_ext_loads.xml", "overground_17_right_stance_101pts.csv")
 
@@ -92,27 +93,32 @@ def model_mass(osim: Path) -> float:
 def build_level_walking(shared: Path) -> StanceInputs:
     src = shared / "gait" / "level_walking"
     mass = model_mass(ROOT / "models" / "smith2019" / "smith2019.osim")
-    lw = from_opensim(src / "overground_17_ik.mot", src / "walking_inverse_dynamics.sto",
-                      src / "overground_17_grf.mot", HEEL_STRIKE, TOE_OFF, body_mass_kg=round(mass, 4),
-                      ext_loads=src / "overground_17_ext_loads.xml", n_points=101, grf_smoothing_s=0.010)
+    # net joint moments from our own inverse dynamics (kneefmu.inverse_dynamics) on the shipped model: the source
+    # project's walking_inverse_dynamics.sto is not used, its knee columns are what is left after the knee's
+    # ligaments and contact (shared/README.md)
+    lw = from_opensim(src / "overground_17_ik.mot", None, src / "overground_17_grf.mot", HEEL_STRIKE, TOE_OFF,
+                      body_mass_kg=round(mass, 4), ext_loads=src / "overground_17_ext_loads.xml", n_points=101,
+                      grf_smoothing_s=0.010, cutoff_hz=IK_CUTOFF_HZ)
     prov = dict(lw.provenance)
-    # Knee ab/adduction and rotation are prescribed to the knee unit. They are kept from the inverse kinematics,
-    # which the inverse dynamics used: the source project's COMAK prediction (the convenience extract) puts the
-    # knee up to 4 deg more varus than the IK at a small ID frontal moment, an inconsistent pair that leaves the
-    # prescribed knee tens of N*m out of frontal balance (see docs/inputs.md).
+    # Knee ab/adduction and rotation: the marker-based IK values, the knee's starting point. By default the knee unit
+    # solves both from its own equilibrium (free secondary rotations); prescribed, they are the IK's.
     for q in ("knee_add_r", "knee_rot_r", "knee_tx_r", "knee_ty_r", "knee_tz_r"):
-        prov[q] = Provenance("measured", prov[q].detail + "; knee secondary DOF from marker-based IK, consistent "
-                             "with the inverse dynamics (the knee unit computes its own translations)")
+        prov[q] = Provenance("measured", prov[q].detail + "; knee secondary DOF from marker-based IK (the knee unit "
+                             "computes its own translations, and by default its own ab/adduction and rotation)")
     source = ("Level walking, right stance of trial overground_17 (Lenhart 2015 subject, self-selected speed), "
               "public repository clnsmith/opensim-jam (Apache-2.0), opensim-jam-release/examples/walking: "
-              "overground_17_ik.mot, walking_inverse_dynamics.sto (ID on the lenhart2015 model), "
-              "overground_17_grf.mot plate 2 = calcn_r (overground_17_ext_loads.xml). "
+              "overground_17_ik.mot, overground_17_grf.mot plate 2 = calcn_r (overground_17_ext_loads.xml). "
               f"Heel strike {HEEL_STRIKE:.4f} s, toe off {TOE_OFF:.4f} s (vertical force > 20 N). "
-              f"Body mass {lw.body_mass_kg:g} kg = total mass of smith2019.osim. Built by scripts/build_gait_inputs.py.")
-    notes = ("Moments: OpenSim ID generalized forces = internal (net) joint moments, positive in the positive "
-             "coordinate direction (flexion, adduction, positive rotation, dorsiflexion).",
+              f"Net joint moments and leg inertial loads: kneefmu.inverse_dynamics on smith2019.osim (IK "
+              f"{IK_CUTOFF_HZ:g} Hz low-pass). Body mass {lw.body_mass_kg:g} kg = total mass of smith2019.osim. "
+              "Built by scripts/build_gait_inputs.py.")
+    notes = ("Moments: net joint moments (no muscle, ligament or contact force inside), generalized forces of the "
+             "coordinates = internal moments on the distal segment, positive in the positive coordinate direction "
+             "(flexion, adduction, positive rotation, dorsiflexion); Newton-Euler with the model's segment inertias.",
              "GRF: force of the ground on the right foot, ground frame x forward, y up, z right; COP in ground "
-             "(m); grf_r_ty = free moment about the vertical at the COP.")
+             "(m); grf_r_ty = free moment about the vertical at the COP.",
+             "leg_inertial_*: d'Alembert force (at the tibia_r origin) and moment of the bodies distal to the knee, "
+             "ground axes: with their weights and the GRF they reproduce the net knee moments.")
     return replace(lw, provenance=prov, source=source, notes=notes)
 
 
@@ -140,7 +146,7 @@ def passive_path(flexion: np.ndarray, step_deg: float = 5.0) -> tuple[np.ndarray
 def loaded_rotations(inputs: StanceInputs, pct_step: float = 5.0, log=print) -> tuple[np.ndarray, np.ndarray, list]:
     """Knee ab/adduction and rotation (rad, on ``inputs.pct``) at which the shipped knee balances the loads of
     ``inputs``: the coupled knee / MS iteration (FMUs built in a temporary folder) with free secondary rotations
-    (kneefmu run --free-rotations: the knee unit solves both rotations for zero unbalanced moments, the MS unit's
+    (kneefmu run, default free rotations: the knee unit solves both rotations for zero unbalanced moments, the MS unit's
     knee_add/knee_rot rows released) every ``pct_step`` % of stance, warm-started along the stance phase from the
     rotations of ``inputs``; a cubic spline through the instants that converged. Returns (add, rot, the converged
     pct). Raises RuntimeError when fewer than 80 % of the instants converge."""
@@ -232,7 +238,7 @@ def build_stair_ascent(level: StanceInputs, mass_kg: float = DEFAULT_MASS_KG, *,
         for q in ("knee_add_r", "knee_rot_r"):
             prov[q] = Provenance("model", "loaded equilibrium of the shipped knee model under the reconstructed "
                                  "loads: the coupled knee/MS iteration with free secondary rotations (kneefmu run "
-                                 "--free-rotations, started from the model's passive path) every 5 % of stance, "
+                                 "with its default free rotations, started from the model's passive path) every 5 % of stance, "
                                  "cubic spline through the converged instants"
                                  + (f" (interpolated at {', '.join(missing)} %)" if missing else "")
                                  + "; no sourced stair-ascent value")
@@ -262,9 +268,11 @@ Derived from the public repository **clnsmith/opensim-jam** (Apache License 2.0,
 `LICENSE-opensim-jam.txt` in this folder), `opensim-jam-release/examples/walking`: trial overground_17 of the
 subject of Lenhart RL, Kaiser J, Smith CR, Thelen DG (2015) *Prediction and validation of load-dependent
 behavior of the tibiofemoral and patellofemoral joints during movement*, Ann Biomed Eng 43:2675–2685.
-Files used: `overground_17_ik.mot`, `walking_inverse_dynamics.sto`, `overground_17_grf.mot`,
-`overground_17_ext_loads.xml`. Modification: resampled to 101 points over right stance (1.2630–1.9415 s),
-degrees kept, 10 ms moving average on the force plate signals, COP from the moment-preserving average.
+Files used: `overground_17_ik.mot`, `overground_17_grf.mot`, `overground_17_ext_loads.xml`. Modification:
+resampled to 101 points over right stance (1.2630–1.9415 s), IK low-pass filtered at 6 Hz, 10 ms moving average
+on the force plate signals, COP from the moment-preserving average; net joint moments and leg inertial loads
+computed by kneefmu's inverse dynamics on smith2019.osim. `opensim/walking_inverse_dynamics.sto` is copied as a
+source file only (its knee columns are not net joint moments; not used for the inputs).
 Built by `scripts/build_gait_inputs.py`.
 
 ## stair_ascent_stance.csv

@@ -1,5 +1,5 @@
 """Regenerate tests/fixtures/knee_fmu_reference.json: knee-unit solutions for a sequence of stored poses and force
-sets (walking and stair-ascent stance instants), each warm-started from the previous one as the FMU does.
+sets (walking stance instants, GRF at the measured COP with the leg inertial loads), each warm-started from the previous one as the FMU does.
 
 Run only when the knee model or solver changes on purpose; the regression test compares the FMU against it.
     python scripts/make_knee_fmu_reference.py
@@ -15,10 +15,12 @@ import numpy as np
 from kneefmu.knee_unit import KneeUnit
 from kneefmu.ms_unit import MusculoskeletalUnit
 from kneefmu.resources import gait_input_path
-from kneefmu.stance_inputs import ANGLES, KNEE_TRANSLATIONS, load_stance_csv, resample
+from kneefmu.external_loads import LegLoadInputs
+from kneefmu.stance_inputs import (ANGLES, KNEE_TRANSLATIONS, PELVIS, PELVIS_TRANSLATIONS, load_stance_csv,
+                                   resample)
 
 OUT = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "knee_fmu_reference.json"
-CASES = [("level_walking", 20.0, 1.0), ("level_walking", 20.0, 1.3), ("stair_ascent", 25.0, 1.0)]
+CASES = [("level_walking", 20.0, 1.0), ("level_walking", 20.0, 1.3), ("level_walking", 50.0, 1.0)]
 
 
 def case_inputs(ms: MusculoskeletalUnit, knee: KneeUnit, activity: str, pct: float, scale: float) -> dict:
@@ -29,8 +31,17 @@ def case_inputs(ms: MusculoskeletalUnit, knee: KneeUnit, activity: str, pct: flo
         q.update(dict(zip(KNEE_TRANSLATIONS, inp.knee_translations[0])))
     forces = ms.solve(q, inp.moments[0]).forces
     F = {n: float(f) * scale for n, f in zip(ms.model.names, forces) if n in knee.muscles}
+    pose.update(dict(zip(PELVIS, map(float, inp.pelvis[0]))))
+    pose.update(dict(zip(PELVIS_TRANSLATIONS, map(float, inp.pelvis_translations[0]))))
     return {"activity": activity, "pct": pct, "scale": scale, "pose": pose, "forces": F,
-            "grf": list(map(float, inp.grf[0])), "knee_moments": list(map(float, inp.moments[0][3:6]))}
+            "grf": list(map(float, inp.grf[0])), "cop": list(map(float, inp.cop[0])),
+            "free_torque": float(inp.free_moment[0]), "leg_inertia": list(map(float, inp.leg_inertia[0]))}
+
+
+def case_loads(c: dict) -> LegLoadInputs:
+    """The measured loads of a case (GRF at the COP, free moment, leg inertia), as the FMU builds them."""
+    return LegLoadInputs(np.array(c["grf"]), cop=np.array(c["cop"]), free_torque=c["free_torque"],
+                         inertial_force=np.array(c["leg_inertia"][:3]), inertial_moment=np.array(c["leg_inertia"][3:]))
 
 
 def outputs(sol) -> dict:
@@ -48,7 +59,7 @@ def main() -> None:
     cases, warm = [], None
     for activity, pct, scale in CASES:
         c = case_inputs(ms, knee, activity, pct, scale)
-        res = knee.solve(c["pose"], c["forces"], c["grf"], c["knee_moments"], initial=warm)
+        res = knee.solve(c["pose"], c["forces"], case_loads(c), initial=warm)
         warm = res.solution  # as the FMU (warm_start_from_latest)
         c["outputs"] = outputs(res.solution)
         cases.append(c)

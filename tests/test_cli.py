@@ -35,6 +35,27 @@ def test_parse_fallbacks():
     assert parse_fallbacks("relaxation, free-rotations") == ("relaxation", "free-rotations")
 
 
+def test_muscle_set_option_recorded_printed_and_reported(tmp_path, capsys, fmus):
+    """--muscle-set extended: ankle reserve 0 by default (--help says so), recorded in the results options,
+    printed in the summary and named in the report table; heel-strike instants converge without a reserve."""
+    from kneefmu_orchestrator.report import quantities, summary_table
+
+    with pytest.raises(SystemExit) as e:
+        main(["run", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert e.value.code == 0
+    assert "--muscle-set {34,extended}" in help_text and "0 N·m with --muscle-set extended" in help_text
+    out = tmp_path / "ext.h5"
+    assert main(["run", "level-walking", "--pct", "5,7", "--muscle-set", "extended", "--no-report", "--quiet",
+                 *fmus, "--out", str(out)]) == 0
+    assert "MS muscle set: extended (43 muscles), ankle-dorsiflexion reserve 0 N·m" in capsys.readouterr().out
+    res = load_results(out)
+    assert res.options["muscle_set"] == "extended" and res.options["ankle_reserve"] == 0.0
+    assert len(res.attrs["muscles"]) == 43
+    rows, text = summary_table(res, quantities(res))
+    assert ["MS muscle set", "extended", "ankle reserve 0 N·m"] in rows and "MS muscle set" in text
+
+
 def test_usage_and_bad_input_exit_2(tmp_path, capsys, fmus):
     with pytest.raises(SystemExit) as e:
         main(["run", "jogging"])

@@ -12,7 +12,9 @@ from fmpy import read_model_description
 from fmpy.validation import validate_fmu
 
 from kneefmu_orchestrator.master import FmuInstance
+from kneefmu.external_loads import LegLoadInputs
 from kneefmu.knee_unit import KneeUnit
+from kneefmu.stance_inputs import LEG_INERTIA
 
 pytestmark = pytest.mark.fmu
 
@@ -30,8 +32,15 @@ def _inputs(case) -> dict:
     vals = {f"q_{k}": v for k, v in case["pose"].items()}
     vals.update({f"F_{k}": v for k, v in case["forces"].items()})
     vals.update(dict(zip(("GRF_x", "GRF_y", "GRF_z"), case["grf"])))
-    vals.update({f"M_id_{c}": m for c, m in zip(KNEE_ROT, case["knee_moments"])})
+    vals.update(dict(zip(("COP_x", "COP_y", "COP_z"), case["cop"])))
+    vals["T_free_y"] = case["free_torque"]
+    vals.update(dict(zip(LEG_INERTIA, case["leg_inertia"])))
     return vals
+
+
+def case_loads(c: dict) -> LegLoadInputs:
+    return LegLoadInputs(np.array(c["grf"]), cop=np.array(c["cop"]), free_torque=c["free_torque"],
+                         inertial_force=np.array(c["leg_inertia"][:3]), inertial_moment=np.array(c["leg_inertia"][3:]))
 
 
 def _outputs(drv: FmuInstance) -> dict:
@@ -48,6 +57,11 @@ def test_model_description(fmu_path, ms_fmu):
     assert md.coSimulation.canGetAndSetFMUstate
     assert v["U_knee_flex_r"].unit == "N.m" and v["tf_med_area"].unit == "m2" and v["pf_p_peak"].unit == "Pa"
     assert v["q_knee_tx_r"].unit == "m" and v["q_pf_flex_r"].unit == "rad" and v["F_vasmed_r"].unit == "N"
+    # total tibial load outputs, right after the contact outputs
+    tib = [f"{c}_{f}" for c in ("tib_med", "tib_lat", "tib") for f in ("F", "Fx", "Fy", "Fz")]
+    assert all(v[n].causality == "output" and v[n].unit == "N" for n in tib)
+    names = [x.name for x in md.modelVariables]
+    assert names[names.index("mt_lat_cop_z") + 1:names.index("mt_lat_cop_z") + 13] == tib
     # the interface connects one-to-one with the MS FMU
     ms = read_model_description(str(ms_fmu))
     ms_in = {x.name for x in ms.modelVariables if x.causality == "input"}
@@ -69,13 +83,17 @@ def test_fmu_matches_reference_and_library(fmu_path):
             drv.set(_inputs(case))
             assert drv.do_step(drv.time + 1.0)[0]
             out = _outputs(drv)
-            lib = unit.solve(case["pose"], case["forces"], case["grf"], case["knee_moments"], initial=warm)
+            lib = unit.solve(case["pose"], case["forces"], case_loads(case), initial=warm)
             warm = lib.solution  # the FMU follows its latest KneeSolution (warm_start_from_latest)
             s = lib.solution
             # same numbers as the library along the same warm-started sequence
             np.testing.assert_allclose(out["U"], s.unbalanced_moments, atol=1e-9)
             assert out["tf_med_F"] == pytest.approx(s.contact["tf_medial"].magnitude, abs=1e-9)
             assert out["q_pf_tx_r"] == pytest.approx(s.coordinates["pf_tx_r"], abs=1e-12)
+            for c in ("tib_med", "tib_lat", "tib"):   # total tibial load: KneeSolution.tibial, copied
+                t = s.tibial[c]
+                np.testing.assert_allclose(drv.get_real([f"{c}_F", f"{c}_Fx", f"{c}_Fy", f"{c}_Fz"]),
+                                           [t.magnitude, *t.force], atol=1e-9)
             # and the stored reference, within what the solver tolerances allow
             ref = case["outputs"]
             np.testing.assert_allclose(out["U"], ref["U"], atol=0.05)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from kneefmu.errors import ConvergenceError, InputError
-from kneefmu.external_loads import grf_application_point, knee_moments_of_loads
+from kneefmu.external_loads import LegLoadInputs, knee_moments_of_loads, place_leg_loads
 from kneefmu.kinematics import Skeleton
 from kneefmu.knee_model import BODY_GROUP, GROUP_DOFS, N_DOF, KneeLoads, KneeModel
 from kneefmu.transforms import skew
@@ -24,8 +24,8 @@ def km():
 @pytest.fixture(scope="module")
 def loads(km):
     sk = Skeleton(km.model, root_body="ground")
-    app = grf_application_point(sk, POSE, [20.0, 600.0, 15.0], [30.0, -20.0, 2.0])
-    return KneeLoads(dict(MUSCLES), app.grf, app.point_calcn, app.free_moment, 29.78, 7.98)
+    app = place_leg_loads(sk, POSE, _fitted([20.0, 600.0, 15.0], [30.0, -20.0, 2.0]))
+    return KneeLoads(dict(MUSCLES), app.grf, app.point_calcn, app.free_moment, app.point_forces)
 
 
 @pytest.fixture(scope="module")
@@ -34,30 +34,77 @@ def sol(km, loads):
 
 
 # ---------------------------------------------------------------------------------------------------- external loads
+def _fitted(grf, tau, **kw):
+    return LegLoadInputs(np.asarray(grf, float), knee_moments=np.asarray(tau, float), grf_point="fitted", **kw)
+
+
+def _weights_independently(sk, q):
+    """Weights of every massive body below the knee joint (walking the tree by hand), as (point, force) in ground."""
+    model = sk.model
+    below = []
+    for j in model.joints.values():
+        child = model.frame_body(j.child_frame, j)
+        b = child
+        while b not in (None, "ground"):
+            if b == "tibia_proximal_r":
+                below.append(child)
+                break
+            b = sk.parent_body(b)
+    poses = sk.body_transforms(q, below)
+    g = np.array([float(v) for v in model.root.findtext("Model/gravity").split()])
+    return [(poses[b].apply(model.bodies[b].mass_center), model.bodies[b].mass * g) for b in below
+            if model.bodies[b].mass > 0]
+
+
 def test_grf_point_reproduces_knee_moments():
     sk = Skeleton(load_osim(default_osim_path()), root_body="ground")
+    weights = _weights_independently(sk, POSE)
+    # tibia_proximal 0.0082 + menisci 2 x 0.1 + tibia 2.6521 + talus 0.0367 + calcn 1.0086 + toes 0.1613 kg (.osim)
+    assert len(weights) == 7 and sum(-w[1][1] for w in weights) / 9.80665 == pytest.approx(4.0669, abs=1e-3)
     for grf, tau in (([30.0, 700.0, -20.0], [40.0, -35.0, 3.0]), ([-50.0, 400.0, 10.0], [-10.0, 5.0, -1.0])):
-        app = grf_application_point(sk, POSE, grf, tau)
-        np.testing.assert_allclose(app.knee_moments_reproduced, tau, atol=1e-9)
+        app = place_leg_loads(sk, POSE, _fitted(grf, tau))
+        np.testing.assert_allclose(app.knee_moments_applied, tau, atol=1e-9)
         # the free moment is the smallest possible one: along F
         F = np.asarray(grf)
         assert np.linalg.norm(np.cross(app.free_moment, F)) < 1e-9 * np.linalg.norm(F) * (1 + app.free_moment_norm)
         # the point lies on the sole plane (calcn y = 0)
         assert abs(app.point_calcn[1]) < 1e-12
-        # independent recomputation of the moments from the returned point
-        poses = sk.body_transforms(POSE, ["tibia_r", "calcn_r"])
-        com = [poses[b].apply(sk.model.bodies[b].mass_center) for b in ("tibia_r", "calcn_r")]
-        tau2 = -knee_moments_of_loads(sk, POSE, [F, [0, -29.78, 0], [0, -7.98, 0]], [app.point_world] + com,
+        # independent recomputation of the moments from the returned point and the hand-made weights
+        tau2 = -knee_moments_of_loads(sk, POSE, [F] + [w for _, w in weights], [app.point_world] + [c for c, _ in weights],
                                       app.free_moment)
         np.testing.assert_allclose(tau2, tau, atol=1e-9)
 
 
+def test_measured_cop_loads_and_inertia_reproduce_the_net_knee_moments():
+    """GRF at the measured COP + free torque + weights + inertial wrench: the net knee moments they imply, checked
+    against a hand computation about the knee origin; the fitted point for the same moments is on the sole, near."""
+    sk = Skeleton(load_osim(default_osim_path()), root_body="ground")
+    poses = sk.body_transforms(POSE, ["calcn_r", "tibia_r"])
+    cop = poses["calcn_r"].apply([0.08, -0.01, 0.005])
+    F, T = np.array([40.0, 650.0, -25.0]), 1.5
+    Fi, Mi = np.array([5.0, -8.0, 2.0]), np.array([0.3, -0.2, 1.1])
+    app = place_leg_loads(sk, POSE, LegLoadInputs(F, cop=cop, free_torque=T, inertial_force=Fi, inertial_moment=Mi))
+    np.testing.assert_allclose(app.point_world, cop, atol=1e-12)
+    weights = _weights_independently(sk, POSE)
+    forces = [F, Fi] + [w for _, w in weights]
+    points = [cop, poses["tibia_r"].p] + [c for c, _ in weights]
+    tau = -knee_moments_of_loads(sk, POSE, forces, points, np.array([0.0, T, 0.0]) + Mi)
+    np.testing.assert_allclose(app.knee_moments_applied, tau, atol=1e-9)
+    fit = place_leg_loads(sk, POSE, _fitted(F, tau, cop=cop, inertial_force=Fi, inertial_moment=Mi))
+    np.testing.assert_allclose(fit.knee_moments_applied, tau, atol=1e-9)
+    assert 0.0 <= fit.cop_offset < 0.1 and np.isnan(app.cop_offset)
+
+
 def test_grf_zero_force_and_bad_input():
     sk = Skeleton(load_osim(default_osim_path()), root_body="ground")
-    app = grf_application_point(sk, POSE, [0.0, 0.0, 0.0], [10.0, 0.0, 0.0])
-    np.testing.assert_allclose(app.knee_moments_reproduced, [10.0, 0.0, 0.0], atol=1e-9)
+    app = place_leg_loads(sk, POSE, _fitted([0.0, 0.0, 0.0], [10.0, 0.0, 0.0]))
+    np.testing.assert_allclose(app.knee_moments_applied, [10.0, 0.0, 0.0], atol=1e-9)
     with pytest.raises(InputError):
-        grf_application_point(sk, POSE, [0.0, np.nan, 0.0], [0, 0, 0])
+        _fitted([0.0, np.nan, 0.0], [0, 0, 0])
+    with pytest.raises(InputError, match="centre of pressure"):
+        LegLoadInputs(np.array([0.0, 600.0, 0.0]))  # measured without a COP
+    with pytest.raises(InputError, match="not under the foot"):
+        place_leg_loads(sk, POSE, LegLoadInputs(np.array([0.0, 600.0, 0.0]), cop=np.array([3.0, 0.0, 0.0])))
 
 
 # ---------------------------------------------------------------------------------------------------- model
@@ -125,8 +172,7 @@ def _independent_wrenches(km, sol, loads):
                 out[key][0] += sgn * f.sum(axis=0)
                 out[key][1] += sgn * np.cross(c - o, f).sum(axis=0)
     Rw = km.R_world_fd.T
-    down = Rw @ np.array([0.0, -1.0, 0.0])
-    out["tibia"][0] += (loads.tibia_weight + loads.foot_weight) * down + Rw @ loads.grf
+    out["tibia"][0] += Rw @ (sum((f for _, _, f in loads.point_forces), np.zeros(3)) + loads.grf)
     return out
 
 
@@ -158,6 +204,71 @@ def test_outputs_consistent(km, loads, sol):
     assert np.all(np.abs(sol.unbalanced_moments) < 500)
 
 
+def _pair_forces_on_tibia(km, sol):
+    """Force on the tibia (femur_distal_r frame) of each pair touching it, straight from ContactPair.evaluate (not
+    from the solution's summaries): TF medial / lateral (tibial-cartilage triangles z < 0 / z >= 0), mt_med, mt_lat."""
+    km.set_prescribed(POSE)
+    poses = km.poses(sol.state)
+    out = {}
+    for pair in km.contact_pairs:
+        XC, XT = poses[pair.casting.body], poses[pair.target.body]
+        X = XT.inverse() @ XC
+        res = pair.evaluate(X.R, X.p)
+        if pair.name == "tf_contact":            # tibia = casting body
+            assert BODY_GROUP[pair.casting.body] == "tibia"
+            z = pair.casting.mesh.centroids[:, 2]
+            f = -(res.pressure * pair.casting.mesh.areas)[:, None] * pair.casting.mesh.normals  # casting frame
+            out["tf_medial"], out["tf_lateral"] = (XC.R @ f[m].sum(axis=0) for m in (z < 0, z >= 0))
+            np.testing.assert_allclose(out["tf_medial"] + out["tf_lateral"], XT.R @ res.force_on_casting, atol=1e-9)
+        elif pair.name in ("mt_med", "mt_lat"):  # meniscus = casting body, tibia = target
+            assert BODY_GROUP[pair.target.body] == "tibia"
+            out[pair.name] = XT.R @ res.force_on_target
+    return out
+
+
+def test_total_tibial_load_is_the_sum_of_the_pair_forces_on_the_tibia(km, sol):
+    f = _pair_forces_on_tibia(km, sol)
+    tib = sol.tibial
+    np.testing.assert_allclose(tib["tib_med"].force, f["tf_medial"] + f["mt_med"], atol=1e-9)
+    np.testing.assert_allclose(tib["tib_lat"].force, f["tf_lateral"] + f["mt_lat"], atol=1e-9)
+    np.testing.assert_allclose(tib["tib"].force, sum(f.values()), atol=1e-9)
+    np.testing.assert_allclose(tib["tib"].force, tib["tib_med"].force + tib["tib_lat"].force, atol=1e-9)
+    for k, t in tib.items():
+        assert t.magnitude == pytest.approx(np.linalg.norm(t.force), abs=1e-12), k
+    # the cartilage part is the reported TF compartment force; the mt compartments report the force on the meniscus
+    np.testing.assert_allclose(tib["tib_med"].parts["tf_medial"], sol.contact["tf_medial"].force, atol=1e-12)
+    np.testing.assert_allclose(tib["tib_med"].parts["mt_med"], -sol.contact["mt_med"].force, atol=1e-12)
+    # physics: both the femoral cartilage and the meniscus push the tibia distally (along -tibia y), so the total
+    # compressive load of each side is larger than the cartilage-only one
+    y_tib = km.poses(sol.state)["tibia_proximal_r"].R[:, 1]
+    for side, tf, mt in (("tib_med", "tf_medial", "mt_med"), ("tib_lat", "tf_lateral", "mt_lat")):
+        assert f[mt] @ y_tib < -5.0 and f[tf] @ y_tib < -50.0, side
+        assert -tib[side].force @ y_tib > -sol.contact[tf].force @ y_tib + 5.0, side
+
+
+def test_each_meniscus_passes_the_femoral_load_to_the_tibia_and_its_attachments(km, sol):
+    """Equilibrium of a meniscus: femur on meniscus - meniscus on tibia = what the meniscus pulls on its attachments
+    (minus the attachment forces on it: horns, coronary and transverse ligaments); no muscle acts on a meniscus."""
+    km.set_prescribed(POSE)
+    poses = km.poses(sol.state)
+    q = km.path_coordinates(sol.state)
+    menisci = {"meniscus_medial_r": ("mf_med", "mt_med"), "meniscus_lateral_r": ("mf_lat", "mt_lat")}
+    attach = {m: np.zeros(3) for m in menisci}
+    for b in km.ligaments:
+        g = b.path.evaluate(poses, q)
+        for body, fk in zip(g.bodies, b.force(g.length)[0] * g.unit_forces()):
+            if body in attach:
+                attach[body] += fk
+    for path in km.muscle_paths.values():
+        assert not set(path.evaluate(poses, q).bodies) & set(menisci)
+    for m, (mf, mt) in menisci.items():
+        side = "tib_med" if "medial" in m else "tib_lat"
+        from_femur = sol.contact[mf].force                       # on the meniscus
+        to_tibia = sol.tibial[side].parts[mt]                    # meniscus on the tibia
+        np.testing.assert_allclose(from_femur - to_tibia, -attach[m], atol=2e-3)
+        assert np.linalg.norm(attach[m]) > 1.0 and np.linalg.norm(to_tibia) > 5.0, m
+
+
 def test_zero_loads_passive_equilibrium(km, sol):
     s = solve_knee(km, POSE, KneeLoads(), initial=sol.state)
     assert s.max_force_residual < 1e-3 and s.max_moment_residual < 1e-4
@@ -166,8 +277,8 @@ def test_zero_loads_passive_equilibrium(km, sol):
 
 def test_anterior_load_raises_translation_and_acl(km, loads, sol):
     base = solve_knee(km, POSE, loads, initial=sol.state)
-    pushed = KneeLoads(loads.muscle_forces, loads.grf, loads.grf_point_calcn, loads.free_moment, loads.tibia_weight,
-                       loads.foot_weight, extra_tibia_force=np.array([100.0, 0.0, 0.0]))  # +x femur = anterior
+    pushed = KneeLoads(loads.muscle_forces, loads.grf, loads.grf_point_calcn, loads.free_moment, loads.point_forces,
+                       extra_tibia_force=np.array([100.0, 0.0, 0.0]))  # +x femur = anterior
     s = solve_knee(km, POSE, pushed, initial=sol.state)
     assert s.coordinates["knee_tx_r"] > base.coordinates["knee_tx_r"] + 1e-4
     assert s.ligament_forces["ACL"] > base.ligament_forces["ACL"] + 20.0
@@ -178,7 +289,7 @@ def test_quadriceps_raise_pf_contact(km, loads, sol):
     more["VL"] += 400.0
     more["VM"] += 300.0
     s = solve_knee(km, POSE, KneeLoads(more, loads.grf, loads.grf_point_calcn, loads.free_moment,
-                                       loads.tibia_weight, loads.foot_weight), initial=sol.state)
+                                       loads.point_forces), initial=sol.state)
     assert s.contact["pf"].magnitude > sol.contact["pf"].magnitude + 100.0
 
 
@@ -201,7 +312,7 @@ def test_nonconvergence_raises(km, loads, sol):
 # ---------------------------------------------------------------------------------------------------- solver mechanisms
 def _scaled_loads(loads, muscle=1.0, grf=1.0, **kw):
     return KneeLoads({k: muscle * v for k, v in loads.muscle_forces.items()}, grf * loads.grf, loads.grf_point_calcn,
-                     grf * loads.free_moment, loads.tibia_weight, loads.foot_weight, **kw)
+                     grf * loads.free_moment, loads.point_forces, **kw)
 
 
 def _path_contribution(g, T: float, dT: float, refs: dict, W: dict, J: np.ndarray) -> None:
@@ -340,13 +451,16 @@ def test_blend_loads_end_points(km, loads):
         np.testing.assert_allclose(b.extra_tibia_force, ref.extra_tibia_force)
 
 
-def _fixture_case(name):
+def _fixture_case(name, km_bodies):
     import json
     from pathlib import Path
     d = json.loads((Path(__file__).parent / "fixtures" / name).read_text())
     L = d["loads"]
+    com = {b: km_bodies[b].mass_center for b in ("tibia_r", "calcn_r")}
+    weights = (("tibia_r", com["tibia_r"], np.array([0.0, -L["tibia_weight"], 0.0])),
+               ("calcn_r", com["calcn_r"], np.array([0.0, -L["foot_weight"], 0.0])))  # as captured
     loads = KneeLoads(dict(L["muscle_forces"]), np.array(L["grf"]), np.array(L["grf_point_calcn"]),
-                      np.array(L["free_moment"]), L["tibia_weight"], L["foot_weight"])
+                      np.array(L["free_moment"]), weights)
     return d["prescribed"], loads, d["initial"]
 
 
@@ -355,7 +469,7 @@ def test_cold_solve_past_stalled_intermediate_load_step(km):
     (scale 0.1875) stalls at |r| ~ 0.06 N where a meniscus contact triangle switches on/off (a jump of the
     contact force); it used to end the cold start with ConvergenceError. The final solve must meet the strict
     tolerances and be an equilibrium."""
-    prescribed, loads, initial = _fixture_case("knee_stalled_intermediate_step.json")
+    prescribed, loads, initial = _fixture_case("knee_stalled_intermediate_step.json", km.model.bodies)
     assert initial is None
     s = solve_knee(km, prescribed, loads)
     assert s.max_force_residual < 1e-3 and s.max_moment_residual < 1e-4
@@ -370,7 +484,7 @@ def test_passive_neutral_rotations_balance_the_unloaded_knee():
     assert np.all(np.abs(sol.unbalanced_moments[1:]) < 0.2)
     # away from that path the unloaded knee needs a moment: varus costs an adduction moment
     pose = dict(knee_flex_r=np.radians(40.0), knee_add_r=add + np.radians(1.0), knee_rot_r=rot)
-    s = unit.solve(pose, {}, np.zeros(3), np.zeros(3), initial=sol.coordinates).solution
+    s = unit.solve(pose, {}, _fitted(np.zeros(3), np.zeros(3)), initial=sol.coordinates).solution
     assert s.unbalanced_moments[1] > 1.0
 
 
@@ -379,9 +493,9 @@ def test_free_rotations_zero_the_frontal_and_transverse_unbalanced_moments():
     unit = KneeUnit()
     pose = dict(knee_flex_r=np.radians(30.0), knee_add_r=np.radians(2.0), knee_rot_r=0.0, hip_flex_r=0.3)
     forces = {"vasmed_r": 300.0, "vaslat_r": 300.0, "semimem_r": 150.0, "bflh_r": 150.0}
-    grf, moments = np.array([0.0, 600.0, 0.0]), np.array([-10.0, 5.0, 0.0])
-    prescribed = unit.solve(pose, forces, grf, moments).solution
-    free = unit.solve_free_rotations(pose, forces, grf, moments, initial=prescribed, tolerance=0.1)
+    loads = _fitted(np.array([0.0, 600.0, 0.0]), np.array([-10.0, 5.0, 0.0]))
+    prescribed = unit.solve(pose, forces, loads).solution
+    free = unit.solve_free_rotations(pose, forces, loads, initial=prescribed, tolerance=0.1)
     assert np.all(np.abs(free.solution.unbalanced_moments[1:]) < 0.1)
     assert free.rotations is not None
     # the prescribed varus was not the equilibrium: that knee needed a frontal moment, the free one does not

@@ -145,6 +145,32 @@ def test_failed_attempt_is_retried_from_the_instant_start_with_the_fallback(fmus
         assert m._plan[0][2] is not m._plan[1][2] and m._plan[1][2].omega == 0.3
 
 
+def test_muscle_set_is_discovered_from_the_ms_fmu(fmus, walking):
+    """muscle_set "extended": the master takes its muscle list from the MS FMU (active_muscles; the FMU declares
+    outputs for every shipped set), the knee interface stays the 13 knee-crossing muscles, and the default ankle
+    reserve is 0 — a heel-strike instant with an inverse-dynamics dorsiflexion moment converges without it, where
+    the 34 muscles without a reserve cannot balance it. The 34 (default) keep their 15 N·m reserve and outputs."""
+    inp = resample(walking, [5.0, 7.0])
+    assert np.all(inp.moments[:, 6] > 4.0)
+    o34, oext = MasterOptions(), MasterOptions(muscle_set="extended")
+    o34.validate(), oext.validate()
+    assert (o34.ankle_reserve, oext.ankle_reserve) == (15.0, 0.0)
+    with pytest.raises(Exception, match="muscle set"):
+        MasterOptions(muscle_set="44").validate()
+    with CoupledMaster(fmus["ms"], fmus["double"], inp, o34) as m34:
+        assert len(m34.muscles) == 34 and "F_tibant_r" not in m34.ms_outputs and "F_soleus_r" in m34.ms_outputs
+        knee_muscles = m34.knee_muscles
+    res, _ = run_double(fmus, inp, ankle_reserve=0.0, fallbacks=())
+    assert [r.status for r in res] == ["failed", "failed"] and all("ankle_flex_r" in r.reason for r in res)
+    with CoupledMaster(fmus["ms"], fmus["double"], inp, oext) as m:
+        assert len(m.muscles) == 43 and m.muscles[:34] == m34.muscles and m.knee_muscles == knee_muscles
+        res = m.run(range(inp.n))
+    for j, r in enumerate(res):
+        assert r.converged, r.reason
+        assert r.ms_outputs["M_reserve_ankle_flex_r"] == 0.0 and r.ms_outputs["F_tibant_r"] > 20.0
+        assert abs(r.ms_outputs["M_mus_ankle_flex_r"] - inp.moments[j, 6]) <= 0.1 + 1e-6
+
+
 def test_warm_start_from_stored_outputs_repeats_the_uninterrupted_run(fmus, walking):
     """--resume: a new master warm-started from the outputs of the last converged instant (as the results file
     stores them) solves the next instant like the master that ran both."""
@@ -206,13 +232,13 @@ def test_free_rotations_instant_with_the_real_knee(fmus):
 
 
 def test_unbalanceable_prescribed_rotations_fall_back_to_free_rotations(fmus, walking):
-    """Walking heel strike: the IK knee ab/adduction is inconsistent with the shipped knee (the muscles cannot make
+    """Prescribed rotations (the source method), walking heel strike: the IK knee ab/adduction is inconsistent with the shipped knee (the muscles cannot make
     the ~40 N·m it would need), so both prescribed attempts fail as infeasible; the free-rotation retry converges
     with the knee's own ab/adduction and rotation, and says so."""
     inp = resample(walking, [0.0, 5.0])
-    with CoupledMaster(fmus["ms"], fmus["knee"], inp, MasterOptions()) as m:
+    with CoupledMaster(fmus["ms"], fmus["knee"], inp, MasterOptions(free_rotations=False)) as m:
         r = m.run_instant(0)
-        assert not m.options.free_rotations                       # switched back after the attempt
+        assert not m.free_rotations                               # switched back after the attempt
         assert m.knee.get_values(["free_secondary_rotations"])["free_secondary_rotations"] == 0
     assert r.converged, r.reason
     assert r.strategy == f"{DEFAULT_METHOD} + free-rotations"

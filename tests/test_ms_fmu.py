@@ -12,7 +12,7 @@ from fmpy import read_model_description
 from fmpy.validation import validate_fmu
 from kneefmu_orchestrator.master import FmuInstance
 
-from kneefmu.ms_model import DOFS, POSE_COORDS
+from kneefmu.ms_model import DOFS, POSE_COORDS, load_muscle_table
 from kneefmu.ms_unit import MusculoskeletalUnit
 
 pytestmark = pytest.mark.fmu
@@ -44,7 +44,11 @@ def test_model_description_is_valid_and_complete(fmu_path):
     assert md.coSimulation.canGetAndSetFMUstate
     assert names["F_vasmed_r"].unit == "N" and names["M_req_knee_flex_r"].unit == "N.m"
     assert names["q_knee_flex_r"].unit == "rad" and names["sigma_max"].unit == "Pa"
-    assert sum(n.startswith("F_") for n in names) == 34
+    # force outputs for every muscle of every shipped set (the 34 first); the chosen set is a fixed parameter
+    extended = [m.osim_name for m in load_muscle_table("extended")]
+    assert [n[2:] for n in names if n.startswith("F_")] == extended and len(extended) > 34
+    assert names["muscle_set"].causality == "parameter" and names["muscle_set"].variability == "fixed"
+    assert names["muscle_set"].start == "34" and names["active_muscles"].causality == "calculatedParameter"
     assert sum(n.startswith("ins_") for n in names) % 3 == 0 and sum(n.startswith("ins_") for n in names) > 30
 
 
@@ -153,3 +157,38 @@ def test_released_knee_secondary_rows_ignore_those_demands(fmu_path, reference):
     finally:
         strict.close()
         free.close()
+
+
+def test_muscle_set_parameter(fmu_path, reference):
+    """muscle_set "34" (default): active_muscles = the 34, the added muscles' outputs stay 0 and the forces are the
+    reference ones; "extended": the 43 muscles balance a dorsiflexion demand the 34 cannot, with no reserve;
+    an unknown set is refused with a message."""
+    drv34 = FmuInstance(fmu_path, "ms_34", parameters={"muscle_set": "34"})
+    ext = FmuInstance(fmu_path, "ms_ext", parameters={"muscle_set": "extended"})
+    bad = FmuInstance(fmu_path, "ms_bad", parameters={"muscle_set": "all"})
+    try:
+        assert drv34.get_string("active_muscles").split() == reference["muscles"]
+        extended = [m.osim_name for m in load_muscle_table("extended")]
+        assert ext.get_string("active_muscles").split() == extended
+        added = [m for m in extended if m not in reference["muscles"]]
+        case = reference["cases"][0]
+        drv34.set(_inputs(case))
+        assert drv34.do_step(drv34.time + 1.0)[0]
+        np.testing.assert_allclose(drv34.get_real([f"F_{m}" for m in reference["muscles"]]), case["forces"],
+                                   atol=0.05, rtol=1e-4)
+        assert not drv34.get_real([f"{s}{m}" for m in added for s in ("F_", "a_", "Fbw_")]).any()
+        dorsi = dict(case, moments=list(case["moments"][:6]) + [5.0])
+        drv34.set(_inputs(dorsi))
+        ok, _ = drv34.do_step(drv34.time + 1.0)
+        assert not ok and "ankle_flex_r" in drv34.get_string("last_error")
+        ext.set(_inputs(dorsi))
+        assert ext.do_step(ext.time + 1.0)[0]
+        assert abs(ext.get_real(["M_mus_ankle_flex_r"])[0] - 5.0) <= 0.1 + 1e-6
+        assert ext.get_real(["M_reserve_ankle_flex_r"])[0] == 0.0 and ext.get_real(["F_tibant_r"])[0] > 20.0
+        bad.set(_inputs(case))
+        ok, _ = bad.do_step(bad.time + 1.0)
+        assert not ok and "muscle_set" in bad.get_string("last_error")
+    finally:
+        drv34.close()
+        ext.close()
+        bad.close()

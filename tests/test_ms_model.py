@@ -1,4 +1,5 @@
-"""The MS model's geometry: moment arms from r x u against tendon excursion, insertions, JCS moment conversion."""
+"""The MS model's geometry: moment arms from r x u against tendon excursion, insertions, JCS moment conversion;
+the extended muscle set (the 34 + the ankle and foot muscles)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import pytest
 from kneefmu.errors import InputError
 from kneefmu.joint_moments import jcs_to_vector, vector_to_jcs
 from kneefmu.ms_model import DOFS, KNEE_DISTAL, LEG_BODIES, MusculoskeletalModel, load_muscle_table
+from kneefmu.resources import MUSCLE_SETS
 
 
 DEG = np.pi / 180
@@ -16,6 +18,14 @@ DEG = np.pi / 180
 @pytest.fixture(scope="module")
 def ms():
     return MusculoskeletalModel()
+
+
+@pytest.fixture(scope="module")
+def ms_sets(ms):
+    return {"34": ms, "extended": MusculoskeletalModel(muscle_table="extended")}
+
+
+ADDED = ("TA", "TP", "PB", "PL", "PT", "FDL", "FHL", "EDL", "EHL")  # the extended set's ankle and foot muscles
 
 
 # stance-phase poses of walking and stair ascent (rad)
@@ -44,10 +54,13 @@ def test_muscle_table_and_model_agree(ms):
     assert np.all(ms.pcsa > 0)
 
 
+@pytest.mark.parametrize("muscle_set", list(MUSCLE_SETS))
 @pytest.mark.parametrize("pose", STANCE_POSES, ids=[f"pose{i}" for i in range(len(STANCE_POSES))])
-def test_moment_arms_match_tendon_excursion(ms, pose):
+def test_moment_arms_match_tendon_excursion(ms_sets, muscle_set, pose):
     """R from the forces on the distal segments equals -dL/dq (central differences, h = 1e-4), within 1 mm,
-    except where the path switches (wrap on/off or wrap moves to another segment) inside the stencil."""
+    except where the path switches (wrap on/off or wrap moves to another segment) inside the stencil; every muscle
+    of each shipped set (the extended one: the ankle and foot muscles too) is checked at some DOF."""
+    ms = ms_sets[muscle_set]
     h = 1e-4
     q0 = ms.pose_coordinates(pose)
     st = ms.evaluate(q0)
@@ -55,6 +68,7 @@ def test_moment_arms_match_tendon_excursion(ms, pose):
     X_tib_pat = base["tibia_proximal_r"].inverse() @ base["patella_r"]
     checked = skipped = 0
     worst = 0.0
+    checked_cols = set()
     for row, dof in enumerate(DOFS):
         qp, qm = dict(q0), dict(q0)
         qp[dof] = q0.get(dof, ms.skeleton.coordinates[dof].default) + h
@@ -70,9 +84,11 @@ def test_moment_arms_match_tendon_excursion(ms, pose):
             err = abs(r_fd[col] - st.moment_arms[row, col])
             worst = max(worst, err)
             checked += 1
+            checked_cols.add(col)
             assert err < 1e-3, (f"{ms.names[col]} {dof}: r x u gives {st.moment_arms[row, col]*1000:.3f} mm, "
                                 f"tendon excursion {r_fd[col]*1000:.3f} mm")
     assert checked > 0.95 * (checked + skipped)
+    assert checked_cols == set(range(len(ms.names)))
 
 
 def test_moment_arm_signs_are_anatomical(ms):
@@ -93,6 +109,50 @@ def test_moment_arm_signs_are_anatomical(ms):
         assert np.allclose(R[m][:3], 0.0)
     for m in ("ADL", "GMAX1", "PSOAS"):
         assert np.allclose(R[m][3:], 0.0)
+
+
+def test_added_ankle_and_foot_muscles_act_anatomically(ms_sets):
+    """Extended set, at every stance pose: tibialis anterior and the long toe extensors dorsiflex (positive ankle
+    moment arm), soleus, tibialis posterior, the peronei brevis/longus and the long toe flexors plantarflex; none
+    of the added muscles has a hip or knee moment arm (they do not cross those joints)."""
+    ext = ms_sets["extended"]
+    af = DOFS.index("ankle_flex_r")
+    for pose in STANCE_POSES:
+        R = dict(zip(ext.abbrevs, ext.evaluate(pose).moment_arms.T))
+        assert R["TA"][af] > 0.03 and R["SOL"][af] < -0.03
+        for m in ("EDL", "EHL", "PT"):
+            assert R[m][af] > 0.02, m
+        for m in ("TP", "PB", "PL", "FDL", "FHL"):
+            assert R[m][af] < -0.004, m
+        for m in ADDED:
+            np.testing.assert_allclose(R[m][:6], 0.0, atol=1e-12)
+
+
+def test_extended_set_is_the_34_plus_the_ankle_and_foot_muscles(ms, ms_sets):
+    """muscles_extended.csv: the 34 rows unchanged, then the 9 smith2019 ankle and foot muscles (the .osim's only
+    other right-leg muscle is addmagIsch_r, a hip adductor) with PCSA = F_iso x median(PCSA/F_iso of the 34); the 34
+    keep their geometry, and the knee side (knee-crossing muscles, deformed insertions) is the same."""
+    ext = ms_sets["extended"]
+    t34, tex = load_muscle_table("34"), load_muscle_table("extended")
+    n = len(t34)
+    assert tex[:n] == t34 and [m.abbrev for m in tex[n:]] == list(ADDED)
+    osim_muscles = set(ext.model.muscles)
+    assert osim_muscles - {m.osim_name for m in tex} == {"addmagIsch_r"}
+    f_iso = {m: d.max_isometric_force for m, d in ext.model.muscles.items()}
+    k = np.median([m.pcsa_m2 * 1e6 / f_iso[m.osim_name] for m in t34])  # mm^2 per N
+    for m in tex[n:]:
+        assert m.osim_name.endswith("_r") and m.crosses == ("ankle",)
+        assert abs(m.pcsa_m2 * 1e6 - f_iso[m.osim_name] * k) <= 0.5 + 1e-9, m.abbrev
+    a, b = ms.evaluate(STANCE_POSES[1]), ext.evaluate(STANCE_POSES[1])  # (to roundoff: wrap paths start warm)
+    np.testing.assert_allclose(b.lengths[:n], a.lengths, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(b.moment_arms[:, :n], a.moment_arms, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(b.passive_forces[:n], a.passive_forces, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(ext.pcsa[:n], ms.pcsa)
+    # the knee unit takes the knee-crossing muscles of the 34 table (KneeModel): the extended set has the same ones,
+    # at the same table indices, with the same deformed-insertion points
+    assert [m for m in tex if "knee" in m.crosses] == [m for m in t34 if "knee" in m.crosses]
+    assert ext.knee_crossing == ms.knee_crossing and ext.insertion_points() == ms.insertion_points()
+    assert ext.muscle_set == "extended" and ms.muscle_set == "34"
 
 
 def test_deformed_insertions_reproduce_pose_and_change_moment_arms(ms):

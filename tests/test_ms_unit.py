@@ -1,13 +1,18 @@
-"""The MS unit: model + optimisation, warm start, reserves, input checks."""
+"""The MS unit: model + optimisation, warm start, reserves, input checks, muscle sets."""
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from kneefmu.errors import InputError
-from kneefmu.ms_model import DOFS
+from kneefmu.ms_model import DOFS, POSE_COORDS
 from kneefmu.ms_unit import MusculoskeletalUnit
+from kneefmu.resources import gait_input_path
+from kneefmu.stance_inputs import ANGLES, KNEE_TRANSLATIONS, load_stance_csv
 
 DEG = np.pi / 180
 POSE = dict(hip_flex_r=20 * DEG, hip_add_r=3 * DEG, knee_flex_r=15 * DEG, ankle_flex_r=-8 * DEG)
@@ -63,3 +68,71 @@ def test_bad_inputs(unit):
         unit.solve(POSE, bad)
     with pytest.raises(InputError, match="reserve"):
         MusculoskeletalUnit(unit.model, reserves={"elbow": 1.0})
+
+
+# --- muscle sets -------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def unit_extended():
+    return MusculoskeletalUnit(muscle_table="extended")
+
+
+@pytest.fixture(scope="module")
+def heel_strike():
+    """Early-stance rows (<= 15 %) of the walking trial with an inverse-dynamics dorsiflexion moment and their poses (IK angles, knee translations, other coordinates at the model defaults)."""
+    inp = load_stance_csv(gait_input_path("level_walking"))
+    af = DOFS.index("ankle_flex_r")
+    rows = [i for i in range(inp.n) if inp.pct[i] <= 15.0 and inp.moments[i, af] > 0.0]
+    return inp, rows
+
+
+def _pose(unit, inp, i):
+    q = {c: unit.model.skeleton.coordinates[c].default for c in POSE_COORDS}
+    q.update(dict(zip(ANGLES, inp.angles[i])))
+    q.update(dict(zip(KNEE_TRANSLATIONS, inp.knee_translations[i])))
+    return q
+
+
+def test_extended_set_balances_the_heel_strike_dorsiflexion_moments_without_a_reserve(unit, unit_extended,
+                                                                                        heel_strike):
+    """Walking early stance, every row with an inverse-dynamics dorsiflexion moment: its hip, knee flexion and
+    ankle moments (knee ab/adduction and rotation rows released, as in the free-rotations retry, so that only the
+    ankle is at stake): with the 34 muscles (no dorsiflexor, no reserve) the ankle row is infeasible, the only one;
+    the extended set balances every row with its own dorsiflexors (tibialis anterior carrying the largest part),
+    no reserve."""
+    inp, rows = heel_strike
+    af = DOFS.index("ankle_flex_r")
+    ta = unit_extended.model.abbrevs.index("TA")
+    released = ("knee_add_r", "knee_rot_r")
+    u34 = MusculoskeletalUnit(unit.model, released_dofs=released)
+    uext = MusculoskeletalUnit(unit_extended.model, released_dofs=released)
+    assert len(rows) >= 8 and inp.moments[rows, af].max() > 6.0
+    for i in rows:
+        M = inp.moments[i]
+        r34 = u34.solve(_pose(unit, inp, i), M, warm=False).optimization
+        assert r34.status == "infeasible" and [d for d, _ in r34.infeasible_dofs] == ["ankle_flex_r"], inp.pct[i]
+        res = uext.solve(_pose(unit_extended, inp, i), M)
+        assert res.optimization.success, (inp.pct[i], res.optimization.infeasible_dofs)
+        met = [j for j, d in enumerate(DOFS) if d not in released]
+        assert np.all(np.abs(res.muscle_moments - M)[met] <= 0.1 + 1e-6)
+        assert not res.reserve_moments.any()
+        dorsi = res.forces * np.maximum(res.state.moment_arms[af], 0.0)  # dorsiflexion moment of each muscle
+        assert np.argmax(dorsi) == ta and res.forces[ta] > 20.0
+
+
+def test_34_set_reproduces_the_ms_fmu_reference(unit):
+    """The 34 muscles, named or by default, give the stored MS reference solutions (tests/fixtures, made by
+    scripts/make_ms_fmu_reference.py with MusculoskeletalUnit() warm-started along the instants)."""
+    ref = json.loads((Path(__file__).parent / "fixtures" / "ms_fmu_reference.json").read_text())
+    named = MusculoskeletalUnit(muscle_table="34")
+    assert named.model.names == ref["muscles"] == unit.model.names
+    for case in ref["cases"]:
+        res = named.solve(dict(zip(POSE_COORDS, case["pose"])), case["moments"])
+        assert res.optimization.success
+        np.testing.assert_allclose(res.forces, case["forces"], atol=0.05, rtol=1e-4)
+
+
+def test_muscle_set_of_a_given_model_must_match(unit):
+    with pytest.raises(InputError, match="muscle set"):
+        MusculoskeletalUnit(unit.model, muscle_table="extended")
+    with pytest.raises(InputError, match="muscle set"):
+        MusculoskeletalUnit(muscle_table="no_such_set")

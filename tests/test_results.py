@@ -84,3 +84,35 @@ def test_export(tmp_path, inputs):
     assert sto[sto.index("endheader") + 1].split("\t")[0] == "time"
     t = [float(ln.split("\t")[0]) for ln in sto[sto.index("endheader") + 2:]]
     np.testing.assert_allclose(t, np.interp(inputs.pct, inputs.pct, inputs.time))
+
+
+def test_total_tibial_load_reaches_export_report_and_summary(tmp_path, inputs):
+    """Knee outputs tib_* (total tibial load) travel like every knee output; the report and the run summary show
+    them next to the cartilage-only TF forces, in BW."""
+    from kneefmu.stance_inputs import GRAVITY
+    from kneefmu_orchestrator.cli import summary_text
+    from kneefmu_orchestrator.report import make_report
+
+    p = tmp_path / "r.h5"
+    rf = ResultsFile.create(p, inputs=inputs, activity="a", input_file="x", options={})
+    recs = []
+    for j, pct in enumerate(inputs.pct):
+        r = fake(j, pct)
+        r.knee_outputs.update({"tf_lat_F": 500.0, "tib_med_F": 1000.0 + pct, "tib_lat_F": 700.0 + pct,
+                               "tf_F": 1400.0, "tib_F": 1700.0 + 2 * pct})
+        rf.write_instant(r)
+        recs.append(r)
+    res = load_results(p)
+    np.testing.assert_array_equal(res.series("tib_lat_F"), [710.0, 720.0, 730.0])
+    lines = export_csv(res, tmp_path / "r.csv").read_text().splitlines()
+    assert {"tib_med_F", "tib_lat_F", "tib_F"} <= set(lines[1].split(","))
+    bw = inputs.body_mass_kg * GRAVITY
+    _, table = make_report(p, tmp_path / "rep")
+    rows = {ln[:36].strip(): ln[36:].split() for ln in table.splitlines()}
+    assert float(rows["TF lateral contact"][0]) == pytest.approx(500.0 / bw, abs=1e-3)
+    assert float(rows["TF lateral tibial total"][0]) == pytest.approx(730.0 / bw, abs=1e-3)
+    assert rows["TF tibial total"] == [f"{1760.0 / bw:.3f}", "30"]
+    assert (tmp_path / "rep" / "contact.png").stat().st_size > 1000
+    text = summary_text(p, recs, {r.index: r.status for r in recs}, 3, 1.0, inputs.body_mass_kg)
+    assert (f"medial {930.0 / bw:.2f} / {1030.0 / bw:.2f} BW, lateral {500.0 / bw:.2f} / {730.0 / bw:.2f} BW, "
+            f"both {1400.0 / bw:.2f} / {1760.0 / bw:.2f} BW") in text

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from kneefmu.errors import InputError
-from kneefmu.stance_inputs import (ANGLES, GRF, MOMENTS, Keypoint, StanceInputs, from_opensim,
+from kneefmu.stance_inputs import (ANGLES, GRF, LEG_INERTIA, MOMENTS, Keypoint, StanceInputs, from_opensim,
                                    load_stance_csv, normalise, reconstruct_curve, resample, save_stance_csv,
                                    scale_to_mass)
 
@@ -40,7 +40,9 @@ def test_level_walking_file(level):
     assert level.n == 101 and level.body_mass_kg == pytest.approx(62.2)
     assert level.cop is not None and level.knee_translations is not None and level.time is not None
     assert level.time[0] == pytest.approx(HS) and level.time[-1] == pytest.approx(TO)
-    assert all(level.provenance[q].kind == "measured" for q in level.quantities())
+    computed = set(MOMENTS) | set(LEG_INERTIA)  # net joint moments and leg inertia: kneefmu.inverse_dynamics
+    assert all(level.provenance[q].kind == ("model" if q in computed else "measured") for q in level.quantities())
+    assert level.pelvis_translations is not None and level.leg_inertia is not None
     # COP of plate 2 lies on the ground (y = 0) and moves forward during stance
     assert np.all(np.abs(level.cop[:, 1]) < 1e-9)
     assert level.cop[-1, 0] - level.cop[0, 0] > 0.15
@@ -48,8 +50,11 @@ def test_level_walking_file(level):
 
 def test_level_walking_matches_convenience_extract(level):
     labels, d = _extract()
-    # knee secondary DOFs are excluded: the extract takes them from COMAK, ours are inverse kinematics
+    # knee secondary DOFs are excluded: the extract takes them from COMAK, ours are inverse kinematics; so are the
+    # moments: the extract's come from an ID with the knee's ligaments and contact active (not net joint moments),
+    # ours are net moments, checked against OpenSim in test_inverse_dynamics
     skip = {"knee_add_r_deg", "knee_rot_r_deg", "knee_tx_r_m", "knee_ty_r_m", "knee_tz_r_m"}
+    skip |= {lab for lab in labels if lab.endswith("_moment_Nm")}
     np.testing.assert_allclose(level.pct, d[:, 0])
     np.testing.assert_allclose(level.time, d[:, 1], atol=1e-4)
     for j, lab in enumerate(labels[2:], 2):
@@ -69,7 +74,7 @@ def test_level_walking_matches_convenience_extract(level):
 
 
 def test_rebuild_from_shipped_opensim_files_reproduces_csv(level):
-    built = from_opensim(OS / "overground_17_ik.mot", OS / "walking_inverse_dynamics.sto", OS / "overground_17_grf.mot",
+    built = from_opensim(OS / "overground_17_ik.mot", None, OS / "overground_17_grf.mot",
                          HS, TO, body_mass_kg=62.2, ext_loads=OS / "overground_17_ext_loads.xml")
     for q in level.quantities():
         np.testing.assert_allclose(built.column(q), level.column(q), rtol=1e-8, atol=1e-9, err_msg=q)
@@ -181,7 +186,16 @@ def test_stair_passes_through_every_keypoint(stair):
         assert k.citation
 
 
-def test_stair_sign_and_provenance(stair, level):
+@pytest.fixture(scope="module")
+def stair_template() -> StanceInputs:
+    """The level-walking file the shipped stair reconstruction was built from (the walking moments of the source
+    project's ID, before the walking input's moments became our net joint moments); the reconstruction is to be
+    replaced by the measured stair ensemble (Camargo 2021)."""
+    return load_stance_csv(Path(__file__).parent / "fixtures" / "stair_template_level_walking.csv")
+
+
+def test_stair_sign_and_provenance(stair, stair_template):
+    level = stair_template
     k = next(k for k in stair.keypoints if k.column == "knee_flex_r_moment")
     assert k.value == pytest.approx(-0.92 * 61.9)        # external flexion = internal extensor (negative)
     assert stair.display("knee_flex_r")[:25].min() > 45.0   # early stance knee flexion much larger than walking
@@ -200,7 +214,8 @@ def test_stair_sign_and_provenance(stair, level):
             np.testing.assert_allclose(stair.column(q), ref, rtol=1e-9, atol=1e-9, err_msg=q)
 
 
-def test_stair_is_smooth(stair, level):
+def test_stair_is_smooth(stair, stair_template):
+    level = stair_template
     for q in stair.quantities():
         s = stair.display(q)
         if q in ("knee_add_r", "knee_rot_r"):  # the knee model's loaded equilibrium, not a correction of the template

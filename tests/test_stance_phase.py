@@ -40,11 +40,24 @@ def check_every_instant(inp, res):
 def test_stair_ascent_main_job_converges_at_every_instant(ms_fmu, knee_fmu):
     inp, res = run_stance(ms_fmu, knee_fmu, "stair_ascent")
     check_every_instant(inp, res)
-    # the stair knee rotations are the model's loaded equilibrium: no instant needs the free-rotation retry
-    assert not [r.pct for r in res if "free-rotations" in r.strategy]
+    # default: the knee's own ab/adduction and rotation; where that solve fails (stair 85-90 % on the reconstructed
+    # input: a flat valley of the add/rot moments) the prescribed-rotation retry converges, and says so
+    check_free_rotations([r for r in res if "free-rotations" in r.strategy])
+    assert len([r for r in res if "free-rotations" in r.strategy]) >= 17
+
+
+def check_free_rotations(res):
+    for r in res:
+        assert "free-rotations" in r.strategy
+        U = np.array([r.knee_outputs[f"U_{d}"] for d in KNEE_DOFS])
+        assert np.all(np.abs(U[1:]) < 0.25)                              # the knee balances add/rot itself
+        rot = np.degrees([r.knee_outputs["q_knee_add_r_eq"], r.knee_outputs["q_knee_rot_r_eq"]])
+        assert np.all(np.abs(rot) < 20.0), (r.pct, rot)
 
 
 @pytest.mark.slow
 def test_level_walking_converges_at_every_instant(ms_fmu, knee_fmu):
     inp, res = run_stance(ms_fmu, knee_fmu, "level_walking")
     check_every_instant(inp, res)
+    assert [r.pct for r in res if r.retried] == []
+    check_free_rotations(res)

@@ -7,9 +7,12 @@ in docs/conventions.md):
 * inputs  ``F_<muscle>`` (N, the 13 knee-crossing muscles; same names as the MS FMU's outputs),
   ``q_hip_flex_r q_hip_add_r q_hip_rot_r q_knee_flex_r q_knee_add_r q_knee_rot_r q_ankle_flex_r`` (rad),
   ``q_pelvis_tilt q_pelvis_list q_pelvis_rot`` (rad, default 0 = neutral pelvis),
-  ``GRF_x GRF_y GRF_z`` (N, ground frame), ``M_id_knee_flex_r M_id_knee_add_r M_id_knee_rot_r`` (N.m, the
-  inverse-dynamics knee moments the GRF application point reproduces);
-* parameters ``contact_law`` (0 as the .osim says, 1 linear, 2 nonlinear), ``fidelity`` ("ef"),
+  ``q_pelvis_tx q_pelvis_ty q_pelvis_tz`` (m, place the leg in ground for the COP),
+  ``GRF_x GRF_y GRF_z`` (N, ground frame), ``COP_x COP_y COP_z`` (m, ground) and ``T_free_y`` (N.m, free moment
+  about the vertical) for the measured GRF point, ``leg_inertial_f*`` (N) / ``leg_inertial_m*`` (N.m) the d'Alembert wrench
+  of the bodies distal to the knee (ground axes, force at the tibia_r origin; 0 = quasi-static),
+  ``M_id_knee_flex_r M_id_knee_add_r M_id_knee_rot_r`` (N.m, the net knee moments a fitted GRF point reproduces);
+* parameters ``grf_point`` (0 at the measured COP, 1 fitted to M_id_knee_*), ``contact_law`` (0 as the .osim says, 1 linear, 2 nonlinear), ``fidelity`` ("ef"),
   ``warm_start_from_latest`` (Newton starts from the latest converged solution of the instance, also after a state
   restore: iterating at one communication point then costs a warm solve per iteration),
   ``force_tolerance`` (N), ``moment_tolerance`` (N.m), ``max_iterations``, ``pressure_output_dir`` (write the
@@ -19,7 +22,10 @@ in docs/conventions.md):
   ``q_knee_t*_r``, ``q_pf_*``, ``q_meniscus_*`` (secondary kinematics), contact per compartment ``<c>_F``, ``_Fx``,
   ``_Fy``, ``_Fz`` (N, femur_distal_r frame, force on the tibia/patella/meniscus side), ``_area`` (m2), ``_p_peak``,
   ``_p_mean`` (Pa), ``_cop_x|y|z`` (m, femur_distal_r) for c in tf_med tf_lat tf pf mf_med mt_med mf_lat mt_lat;
-  ``lig_<ligament>`` and ``lig_<bundle>`` (N); ``free_moment`` (N.m), ``grf_point_x|y|z`` (m, calcn_r frame);
+  total tibial load ``<c>_F``, ``_Fx``, ``_Fy``, ``_Fz`` (N, femur_distal_r, force on the tibia: femoral cartilage +
+  meniscus of the side, ``KneeSolution.tibial``) for c in tib_med tib_lat tib;
+  ``lig_<ligament>`` and ``lig_<bundle>`` (N); ``free_moment`` (N.m, what a fitted point could not reproduce), ``grf_point_x|y|z`` (m, calcn_r frame),
+  ``cop_offset`` (m, fitted point to COP), ``M_ext_knee_*`` (N.m, the net knee moments the applied loads imply);
   ``residual_force`` (N), ``residual_moment`` (N.m), ``tibia_equilibrium_error`` (N), ``iterations``, ``solve_time``.
 
 A solve that does not converge makes doStep return Discard with the residual and the body/DOF that failed in the log
@@ -34,6 +40,8 @@ import numpy as np
 
 from kneefmu import knee_model
 from kneefmu.knee_model import KNEE_ROT
+from kneefmu.knee_solver import TIBIAL_LOADS
+from kneefmu.external_loads import GRF_POINT_MODES, POSE_TRANSLATIONS, LegLoadInputs
 from kneefmu.knee_unit import CONTACT_LAWS, POSE_INPUTS as POSE, KneeUnit
 from kneefmu.ligaments import ligament_group
 from kneefmu.ms_model import KNEE_DISTAL
@@ -50,6 +58,8 @@ CONTACT_FIELDS = (("F", "N", "Contact force magnitude"), ("Fx", "N", "Contact fo
                   ("cop_x", "m", "Centre of pressure x (femur_distal_r)"),
                   ("cop_y", "m", "Centre of pressure y (femur_distal_r)"),
                   ("cop_z", "m", "Centre of pressure z (femur_distal_r)"))
+TIBIAL_FIELDS = (("F", "Total tibial load magnitude"), ("Fx", "Total tibial load x (femur_distal_r)"),
+                 ("Fy", "Total tibial load y (femur_distal_r)"), ("Fz", "Total tibial load z (femur_distal_r)"))
 
 
 class KneeModel(KneefmuSlave):
@@ -72,10 +82,30 @@ class KneeModel(KneefmuSlave):
         self.add_real_array("pelvis", array_names("q_", PELVIS), causality="input", unit="rad", start=0.0,
                             min=-np.pi / 2, max=np.pi / 2,
                             description="Pelvis orientation in ground (orients the leg for gravity and the GRF)")
+        self.add_real_array("pelvis_t", array_names("q_", POSE_TRANSLATIONS), causality="input", unit="m",
+                            start=[sk.coordinates[c].default for c in POSE_TRANSLATIONS], min=-1e3, max=1e3,
+                            description="Pelvis translation in ground (places the leg for the measured COP)")
         self.add_real_array("grf", ["GRF_x", "GRF_y", "GRF_z"], causality="input", unit="N", start=0.0,
                             min=-1e4, max=1e4, description="Ground reaction force on the right foot, ground frame")
+        self.add_real_array("cop", ["COP_x", "COP_y", "COP_z"], causality="input", unit="m", start=0.0,
+                            min=-1e3, max=1e3, description="Centre of pressure of the GRF, ground frame "
+                                                          "(grf_point = 0)")
+        self.add_real("T_free_y", causality="input", unit="N.m", start=0.0, min=-1e3, max=1e3,
+                      description="Free moment of the GRF about the vertical at the COP (grf_point = 0)")
+        self.add_real_array("f_inertia", ["leg_inertial_fx", "leg_inertial_fy", "leg_inertial_fz"], causality="input",
+                            unit="N", start=0.0, min=-1e4, max=1e4,
+                            description="d'Alembert force of the bodies distal to the knee, ground axes, at the "
+                                        "tibia_r origin (0 = quasi-static)")
+        self.add_real_array("m_inertia", ["leg_inertial_mx", "leg_inertial_my", "leg_inertial_mz"], causality="input",
+                            unit="N.m", start=0.0, min=-1e3, max=1e3,
+                            description="d'Alembert moment of the bodies distal to the knee about the tibia_r origin, "
+                                        "ground axes (0 = quasi-static)")
         self.add_real_array("m_id", array_names("M_id_", KNEE_ROT), causality="input", unit="N.m", start=0.0,
-                            min=-1e3, max=1e3, description="Inverse-dynamics knee moment reproduced by the GRF point")
+                            min=-1e3, max=1e3, description="Net knee moment a fitted GRF point reproduces "
+                                                           "(grf_point = 1)")
+        self.add_integer("grf_point", causality="parameter", start=0, min=0, max=1,
+                         description="GRF point of application: 0 the measured COP (inputs COP_*, T_free_y), 1 "
+                                     "fitted on the sole to reproduce M_id_knee_*")
         self.add_integer("contact_law", causality="parameter", start=0, min=0, max=2,
                          description="Contact pressure law: 0 as in the .osim, 1 linear, 2 nonlinear")
         self.add_string("fidelity", causality="parameter", start="ef",
@@ -118,6 +148,10 @@ class KneeModel(KneefmuSlave):
         self._contact_names = [c[0] for c in contact]
         self.add_real_array("contact_out", self._contact_names, causality="output", start=0.0,
                             unit=[c[1] for c in contact], description=[c[2] for c in contact])
+        tib = [(f"{c}_{fld}", f"{desc}, on the tibia from femoral cartilage and meniscus, compartment {c}")
+               for c in TIBIAL_LOADS for fld, desc in TIBIAL_FIELDS]
+        self.add_real_array("tibial_out", [n for n, _ in tib], causality="output", unit="N", start=0.0,
+                            description=[d for _, d in tib])
         groups = sorted({ligament_group(n) for n in km.ligament_names})
         self._lig_groups = groups
         self.add_real_array("lig_group", array_names("lig_", groups), causality="output", unit="N", start=0.0,
@@ -128,8 +162,14 @@ class KneeModel(KneefmuSlave):
                             start=0.0, description="Knee rotation used by the solve (solved when free_secondary_rotations)")
         self.add_real("free_moment", causality="output", unit="N.m", start=0.0,
                       description="Magnitude of the free moment added because the GRF alone cannot reproduce the "
-                                  "three knee moments")
-        self.add_real_array("grf_point", ["grf_point_x", "grf_point_y", "grf_point_z"], causality="output",
+                                  "three knee moments (fitted GRF point; 0 with the measured COP)")
+        self.add_real("cop_offset", causality="output", unit="m", start=-1.0,
+                      description="Distance of the fitted GRF point from the COP inputs (grf_point = 1 with a COP); "
+                                  "-1 when not known")
+        self.add_real_array("m_ext", array_names("M_ext_", KNEE_ROT), causality="output", unit="N.m", start=0.0,
+                            description="Net knee moment implied by the applied external loads (GRF, weights, "
+                                        "inertia)")
+        self.add_real_array("grf_point_calcn", ["grf_point_x", "grf_point_y", "grf_point_z"], causality="output",
                             unit="m", start=0.0, description="GRF application point, calcn_r frame")
         self.add_real("residual_force", causality="output", unit="N", start=0.0,
                       description="Largest force residual over the free bodies at the solution")
@@ -154,13 +194,20 @@ class KneeModel(KneefmuSlave):
                              max_iterations=self.max_iterations)
 
     def step(self, t: float, dt: float) -> bool:
-        pose = dict(zip(POSE, self.pose)) | dict(zip(PELVIS, self.pelvis))
+        pose = dict(zip(POSE, self.pose)) | dict(zip(PELVIS, self.pelvis)) | dict(zip(POSE_TRANSLATIONS,
+                                                                                     self.pelvis_t))
         forces = dict(zip(self.muscles, self.F_in))
+        measured = self.grf_point == 0
+        given_cop = measured or bool(np.any(self.cop))  # fitted: a COP given too gives the fitted point's offset
+        loads = LegLoadInputs(np.array(self.grf), cop=np.array(self.cop) if given_cop else None,
+                              free_torque=self.T_free_y if measured else 0.0,
+                              inertial_force=np.array(self.f_inertia), inertial_moment=np.array(self.m_inertia),
+                              knee_moments=np.array(self.m_id), grf_point=GRF_POINT_MODES[self.grf_point])
         start = self._latest if (self.warm_start_from_latest and self._latest is not None) else self.warm
         solve = self.unit.solve_free_rotations if self.free_secondary_rotations else self.unit.solve
         if self.free_secondary_rotations and self.warm_start_from_latest and self._latest_rot is not None:
             pose["knee_add_r"], pose["knee_rot_r"] = self._latest_rot
-        res = solve(pose, forces, np.array(self.grf), np.array(self.m_id), initial=start)
+        res = solve(pose, forces, loads, initial=start)
         self.rot_eq[:] = res.rotations if res.rotations is not None else (pose["knee_add_r"], pose["knee_rot_r"])
         s = res.solution
         self.U[:] = s.unbalanced_moments
@@ -174,10 +221,13 @@ class KneeModel(KneefmuSlave):
             cop = np.nan_to_num(c.center_of_pressure, nan=0.0)
             vals += [c.magnitude, *c.force, c.area, c.peak_pressure, c.mean_pressure, *cop]
         self.contact_out[:] = vals
+        self.tibial_out[:] = [v for c in TIBIAL_LOADS for v in (s.tibial[c].magnitude, *s.tibial[c].force)]
         self.lig_group[:] = [s.ligament_forces.get(g, 0.0) for g in self._lig_groups]
         self.lig_bundle[:] = [s.ligament_bundle_forces[n] for n in self.knee.ligament_names]
-        self.free_moment = float(np.linalg.norm(res.grf.free_moment))
-        self.grf_point[:] = res.grf.point_calcn
+        self.free_moment = res.external.free_moment_norm
+        self.m_ext[:] = res.external.knee_moments_applied
+        self.cop_offset = float(np.nan_to_num(res.external.cop_offset, nan=-1.0))
+        self.grf_point_calcn[:] = res.external.point_calcn
         self.residual_force = float(s.max_force_residual)
         self.residual_moment = float(s.max_moment_residual)
         self.tibia_equilibrium_error = float(np.linalg.norm(s.residual[0:3]))

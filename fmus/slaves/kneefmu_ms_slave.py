@@ -6,11 +6,15 @@ deformed insertions from the knee unit), warm-started from the solution held in 
 * inputs  ``M_req_<dof>`` (N.m, 7: hip_flex_r hip_add_r hip_rot_r knee_flex_r knee_add_r knee_rot_r ankle_flex_r),
   ``q_<coordinate>`` (rad / m: hip 3, knee 6, patella 6, ankle 1), ``ins_<muscle>_<point>_<x|y|z>`` (m, femur_r
   frame; used when ``use_deformed_insertions`` is true);
-* parameters ``sigma_max`` (Pa), ``moment_tolerance`` (N.m), ``body_mass`` (kg), ``use_deformed_insertions``,
-  ``balance_knee_secondary`` (false: the knee_add_r / knee_rot_r equations are released),
-  ``ankle_dorsiflexion_reserve`` (N.m capacity of an explicit ankle dorsiflexion reserve actuator; 0 = none, the
-  34-muscle set has no dorsiflexor — see kneefmu.ms_unit);
-* outputs ``F_<muscle>`` (N), ``a_<muscle>`` (F/(sigma_max PCSA)), ``Fbw_<muscle>`` (F in body weights),
+* parameters ``muscle_set`` (String, fixed: "34" the default, or "extended" = the 34 + the ankle and foot muscles;
+  kneefmu.resources.MUSCLE_SETS), ``sigma_max`` (Pa), ``moment_tolerance`` (N.m), ``body_mass`` (kg),
+  ``use_deformed_insertions``, ``balance_knee_secondary`` (false: the knee_add_r / knee_rot_r equations are
+  released), ``ankle_dorsiflexion_reserve`` (N.m capacity of an explicit ankle dorsiflexion reserve actuator; 0 =
+  none; the 34-muscle set has no dorsiflexor — see kneefmu.ms_unit);
+* calculated parameter ``active_muscles`` (String): the osim names of the muscles of the chosen set, space-separated;
+* outputs ``F_<muscle>`` (N), ``a_<muscle>`` (F/(sigma_max PCSA)), ``Fbw_<muscle>`` (F in body weights), declared
+  for every muscle of every shipped set (an FMU's variables cannot depend on a parameter); a muscle outside the
+  chosen set (listed in ``active_muscles``) stays at 0,
   ``M_mus_<dof>`` (N.m), ``M_reserve_ankle_flex_r`` (N.m), ``cost`` (MPa^3), ``max_violation`` (N.m), ``status`` (0 optimal), ``iterations``,
   ``solve_time`` (s).
 
@@ -22,9 +26,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from kneefmu.errors import ConvergenceError
-from kneefmu.ms_model import DOFS, POSE_COORDS, MusculoskeletalModel
+from kneefmu.errors import ConvergenceError, InputError, ModelError
+from kneefmu.ms_model import DOFS, POSE_COORDS, MusculoskeletalModel, load_muscle_table
 from kneefmu.ms_unit import DEFAULT_MOMENT_TOLERANCE, MusculoskeletalUnit
+from kneefmu.resources import DEFAULT_MUSCLE_SET, MUSCLE_SETS
 from kneefmu.stance_inputs import GRAVITY
 from kneefmu_fmus.names import coordinate_unit, insertion_variable_names
 from kneefmu_fmus.slave_base import KneefmuSlave, array_names
@@ -32,16 +37,26 @@ from kneefmu_fmus.slave_base import KneefmuSlave, array_names
 STATUS_CODES = {"optimal": 0, "infeasible": 1, "failed": 2}
 
 
+def all_muscles() -> list[str]:
+    """osim names of the muscles of every shipped set, in table order (the default set's first)."""
+    names: list[str] = []
+    for muscle_set in sorted(MUSCLE_SETS, key=lambda s: s != DEFAULT_MUSCLE_SET):
+        names += [m.osim_name for m in load_muscle_table(muscle_set) if m.osim_name not in names]
+    return names
+
+
 class MusculoskeletalOptimizer(KneefmuSlave):
     author = "kneefmu"
-    description = ("34-muscle static optimisation of the right leg (smith2019 geometry): minimise sum (F/PCSA)^3 "
-                   "subject to 7 joint-moment equilibria and passive/maximal force bounds")
+    description = ("Static optimisation of the right-leg muscles (smith2019 geometry; 34 muscles, or the extended "
+                   "set with the ankle and foot muscles): minimise sum (F/PCSA)^3 subject to 7 joint-moment "
+                   "equilibria and passive/maximal force bounds")
     version = "0.1.0"
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         self.model = MusculoskeletalModel()
-        names = self.model.names
+        names = all_muscles()  # the output muscles: every shipped set (the active ones: active_muscles)
+        self.out_muscles = names
         sk = self.model.skeleton
         self.add_real_array("M_req", array_names("M_req_", DOFS), causality="input", unit="N.m", start=0.0,
                             min=-2000.0, max=2000.0,
@@ -64,6 +79,12 @@ class MusculoskeletalOptimizer(KneefmuSlave):
             ins_start += list(x)
         self.add_real_array("ins", ins_names, causality="input", unit="m", start=ins_start, min=-1.0, max=1.0,
                             description="Deformed insertion (femur_r frame) of a knee-crossing muscle path point")
+        self.add_string("muscle_set", causality="parameter", start=DEFAULT_MUSCLE_SET,
+                        description="Muscle set: '34' (models/ms/muscles_34.csv, the default) or 'extended' (the 34 "
+                                    "+ the ankle and foot muscles, models/ms/muscles_extended.csv); the F_, a_, "
+                                    "Fbw_ outputs of muscles outside the set stay 0")
+        self.add_string("active_muscles", causality="calculatedParameter", getter=self._active_text,
+                        description="osim names of the muscles of the chosen muscle_set, space-separated")
         self.add_real("sigma_max", causality="parameter", unit="Pa", start=0.6e6, min=1e3, max=1e8,
                       description="Maximal active muscle stress")
         self.add_real("moment_tolerance", causality="parameter", variability="tunable", unit="N.m",
@@ -104,10 +125,27 @@ class MusculoskeletalOptimizer(KneefmuSlave):
         self.warm = None
         self.register_internal_state("warm")
 
+    def _active_text(self) -> str:
+        if self.model.muscle_set == self.muscle_set:
+            return " ".join(self.model.names)
+        if self.muscle_set in MUSCLE_SETS:
+            return " ".join(m.osim_name for m in load_muscle_table(self.muscle_set))
+        return ""
+
     def _make_unit(self) -> MusculoskeletalUnit:
-        if self.model.sigma_max != self.sigma_max:
-            self.model = MusculoskeletalModel(sigma_max=self.sigma_max)
+        if self.muscle_set not in MUSCLE_SETS:
+            raise InputError(f"muscle_set {self.muscle_set!r} is not a shipped muscle set", column="muscle_set",
+                             allowed=", ".join(MUSCLE_SETS))
+        if self.model.sigma_max != self.sigma_max or self.model.muscle_set != self.muscle_set:
+            self.model = MusculoskeletalModel(muscle_table=self.muscle_set, sigma_max=self.sigma_max)
         model = self.model
+        self._cols = [self.out_muscles.index(n) for n in model.names]  # model muscle -> output element
+        where = {(m, pt): (i, k) for i, k, m, pt in model.insertion_points()}
+        missing = [(m, pt) for _, _, m, pt in self.insertions if (m, pt) not in where]
+        if missing or len(where) != len(self.insertions):
+            raise ModelError(f"muscle set {self.muscle_set!r}: knee-crossing insertions differ from the declared "
+                             f"ins_ inputs ({missing or 'extra points'})")
+        self._ins_keys = [where[(m, pt)] for _, _, m, pt in self.insertions]  # ins_ triple -> (muscle, point)
         reserves = {"ankle_flex_r": self.ankle_dorsiflexion_reserve} if self.ankle_dorsiflexion_reserve > 0 else None
         self._unit_key = self._settings()
         released = () if self.balance_knee_secondary else ("knee_add_r", "knee_rot_r")
@@ -128,7 +166,7 @@ class MusculoskeletalOptimizer(KneefmuSlave):
         pose = dict(zip(POSE_COORDS, self.pose_values))
         insertions = None
         if self.use_deformed_insertions:
-            insertions = {(i, k): self.ins[3 * j:3 * j + 3] for j, (i, k, _, _) in enumerate(self.insertions)}
+            insertions = {key: self.ins[3 * j:3 * j + 3] for j, key in enumerate(self._ins_keys)}
         unit.set_warm_state(self.warm)
         res = unit.solve(pose, self.M_req, insertions)
         opt = res.optimization
@@ -139,9 +177,9 @@ class MusculoskeletalOptimizer(KneefmuSlave):
             raise ConvergenceError(f"static optimisation {opt.status} ({opt.solver_message})"
                                    + (f": cannot balance {detail}" if detail else ""),
                                    residual=float(opt.max_violation))
-        self.F[:] = res.forces
-        self.act[:] = res.activations
-        self.Fbw[:] = res.forces / (self.body_mass * GRAVITY)
+        self.F[self._cols] = res.forces  # muscles outside the set keep 0
+        self.act[self._cols] = res.activations
+        self.Fbw[self._cols] = res.forces / (self.body_mass * GRAVITY)
         self.M_mus[:] = res.muscle_moments
         self.M_reserve_ankle_flex_r = float(res.reserve_moments[DOFS.index("ankle_flex_r")])
         self.cost = float(opt.cost)

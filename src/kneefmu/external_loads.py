@@ -1,32 +1,47 @@
-"""External loads on the leg below the knee: where to apply the ground reaction force so that, with the segment
-weights, it reproduces the reported (inverse-dynamics) knee moments.
+"""External loads on the leg below the knee (the knee unit's tibia group): the ground reaction force (GRF) at its
+point of application with a free moment, the weights of the bodies distal to the knee and their inertial
+(d'Alembert) wrench.
 
 Conventions
 -----------
-* World frame = OpenSim ground (x forward, y up, z right); the skeleton is evaluated from ``ground`` with the pelvis
-  coordinates given (default 0 rotations), so "world" is the pelvis-anchored frame when the pelvis angles are 0.
+* World frame = OpenSim ground (x forward, y up, z right). The leg is placed in it by the prescribed pose: pelvis
+  orientation and translation (``pelvis_tilt/list/rot``, ``pelvis_tx/ty/tz``; missing = 0 rotations, model default
+  translations) and the joint angles.
 * Knee moments ``tau`` (N·m) = generalized forces of knee_flex_r, knee_add_r, knee_rot_r (OpenSim ID sign: the
-  moment the proximal side applies to the distal segment, positive in the positive coordinate direction). With the
+  moment the proximal side applies to the distal segment, positive in the positive coordinate direction), with the
   coordinate directions ``w_i`` (:meth:`kinematics.Skeleton.coordinate_directions`, origin ``o`` = tibia_proximal_r
-  origin) the net knee moment vector M_net solves ``w_i . M_net = tau_i`` (the Grood–Suntay axes are not orthogonal).
-* Static balance of the leg-below-knee free body about o::
+  origin).
+* Weights (:func:`leg_weights`): every body distal to ``knee_r`` in the model tree (tibia, menisci, talus,
+  calcaneus, toes) with its .osim mass at its centre of mass, gravity of the .osim — the same bodies and masses as
+  the inverse dynamics (:mod:`kneefmu.inverse_dynamics`). The menisci, free bodies in the knee unit, hand their
+  weight to the tibia at their model-default place (0.1 kg each).
+* Inertial loads: force (ground axes) applied at the tibia_r origin and moment (ground axes), the d'Alembert wrench
+  of the same bodies (:class:`kneefmu.inverse_dynamics.NetJointLoads`); zero = quasi-static.
 
-      M_net + (r - o) x F + sum_k (c_k - o) x W_k + M_free = 0
+GRF placement (:func:`place_leg_loads`)
+--------------------------------------
+* ``"measured"``: at the measured centre of pressure (ground), with the measured free moment ``T_y`` about the
+  vertical. The COP is converted to the calcn_r frame at the prescribed pose and stays fixed in the foot. With net
+  knee moments from :mod:`kneefmu.inverse_dynamics` on the same pose, weights and inertia, the applied loads
+  reproduce those moments exactly.
+* ``"fitted"`` (inputs without a COP, e.g. normalised literature curves as in the source method): the point where
+  the GRF's line of action meets the sole plane such that the loads reproduce the given knee moments. Static balance
+  of the leg below the knee about o::
 
-  F: GRF (world), r: its point of application, W_k: weights (0, -w_k, 0) at the tibia_r and calcn_r centres of mass
-  (defaults 29.78 N and 7.98 N), M_free: a free moment, non-zero only when needed.
-* Solution: ``b = -M_net - sum (c_k - o) x W_k``; the part of b along F cannot come from a force F at any point, so
-  ``M_free = (b . F^) F^`` (the smallest free moment) and ``r = o + F x b_perp / |F|^2 + lambda F`` (any lambda).
-  **Choice of lambda**: r lies on the *sole plane*, the plane through the point ``(0, sole_height, 0)`` of the calcn_r
-  frame with normal = calcn_r y axis (default sole_height = 0: the calcaneus origin, at the heel). If the line of
-  action is parallel to that plane (|n.F| < 1e-3 |F|) the point of the line nearest the calcaneus origin is taken.
-  If |F| < 1e-6 N there is no line: r = calcaneus origin and M_free = b.
-* The point is returned in the calcn_r frame too (``point_calcn``): the knee unit keeps it fixed in the foot.
+      M_net + (r - o) x F + sum_k (c_k - o) x W_k + (p - o) x F_in + M_in + M_free = 0
+
+  ``b = -M_net - sum (c_k - o) x W_k - (p - o) x F_in - M_in``; the part of b along F cannot come from a force F at
+  any point, so ``M_free = (b . F^) F^`` (the smallest free moment) and ``r = o + F x b_perp / |F|^2 + lambda F``.
+  **Choice of lambda**: r lies on the *sole plane*, through ``(0, sole_height, 0)`` of calcn_r with normal = calcn_r
+  y axis (default sole_height = 0: the calcaneus origin, at the heel). If the line of action is parallel to that
+  plane (|n.F| < 1e-3 |F|) the point of the line nearest the calcaneus origin is taken. If |F| < 1e-6 N there is no
+  line: r = calcaneus origin and M_free = b. When a COP is given too, its distance from the fitted point is
+  reported (``cop_offset``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -35,25 +50,69 @@ from .kinematics import Skeleton
 from .transforms import Transform
 
 KNEE_ROT_COORDS = ("knee_flex_r", "knee_add_r", "knee_rot_r")
-TIBIA_WEIGHT_N = 29.78
-FOOT_WEIGHT_N = 7.98
-WEIGHT_BODIES = ("tibia_r", "calcn_r")
+#: The bodies the knee unit moves with the tibia (foot welded at the prescribed ankle angle).
+TIBIA_GROUP_BODIES = ("tibia_proximal_r", "tibia_r", "talus_r", "calcn_r", "toes_r")
+#: The body at whose origin the inertial force is applied.
+INERTIA_BODY = "tibia_r"
+GRF_POINT_MODES = ("measured", "fitted")
+#: A measured COP further than this from the calcaneus origin is not under the foot: an input error.
+MAX_COP_DISTANCE_M = 0.5
+POSE_TRANSLATIONS = ("pelvis_tx", "pelvis_ty", "pelvis_tz")
 
 
 @dataclass
-class GRFApplication:
-    """Result of :func:`grf_application_point` (world = ground frame, N, m, N·m)."""
+class LegLoadInputs:
+    """The measured loads on the leg below the knee at one instant (ground frame, SI).
+
+    ``grf`` (3,) N on the right foot; ``cop`` (3,) m its centre of pressure or None; ``free_torque`` N·m about the
+    vertical at the COP; ``inertial_force`` / ``inertial_moment`` (3,) the d'Alembert wrench of the bodies distal to
+    the knee (force at the tibia_r origin); ``knee_moments`` (3,) net knee moments (N·m) that a fitted GRF point must
+    reproduce; ``grf_point`` "measured" (needs ``cop``) or "fitted" (needs ``knee_moments``)."""
+
+    grf: np.ndarray
+    cop: np.ndarray | None = None
+    free_torque: float = 0.0
+    inertial_force: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    inertial_moment: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    knee_moments: np.ndarray | None = None
+    grf_point: str = "measured"
+
+    def __post_init__(self):
+        if self.grf_point not in GRF_POINT_MODES:
+            raise InputError(f"grf_point {self.grf_point!r}", column="grf_point", allowed=", ".join(GRF_POINT_MODES))
+        self.grf = _check_vec("grf", self.grf)
+        self.cop = None if self.cop is None else _check_vec("cop", self.cop)
+        self.knee_moments = None if self.knee_moments is None else _check_vec("knee_moments", self.knee_moments)
+        self.inertial_force = _check_vec("inertial_force", self.inertial_force)
+        self.inertial_moment = _check_vec("inertial_moment", self.inertial_moment)
+        self.free_torque = float(_check_vec("free_torque", [self.free_torque], 1)[0])
+        if self.grf_point == "measured" and self.cop is None:
+            raise InputError("the measured GRF point needs a centre of pressure", column="cop",
+                             allowed="3 finite numbers (m, ground), or grf_point='fitted' with knee_moments")
+        if self.grf_point == "fitted" and self.knee_moments is None:
+            raise InputError("a fitted GRF point needs the net knee moments to reproduce", column="knee_moments",
+                             allowed="3 finite numbers (N·m), or grf_point='measured' with a cop")
+
+
+@dataclass
+class LegLoads:
+    """The loads placed on the leg (result of :func:`place_leg_loads`; world = ground frame, N, m, N·m)."""
 
     grf: np.ndarray  # (3,) world
-    point_world: np.ndarray  # (3,) world
+    point_world: np.ndarray  # (3,) world, GRF point of application
     point_calcn: np.ndarray  # (3,) calcn_r frame
-    free_moment: np.ndarray  # (3,) world, applied to the foot
-    knee_moments_target: np.ndarray  # (3,) the reported moments
-    knee_moments_reproduced: np.ndarray  # (3,) moments reproduced by GRF + weights + free moment
+    free_moment: np.ndarray  # (3,) world, every free moment on the leg (measured torque, inertial moment, fit rest)
+    point_forces: tuple  # ((body, point in body frame, force world), ...): weights and the inertial force
+    grf_point: str  # "measured" or "fitted"
+    knee_moments_applied: np.ndarray  # (3,) net knee moments these loads imply (= -their generalized forces)
+    knee_moments_target: np.ndarray | None = None  # (3,) the moments a fitted point reproduces
+    fit_free_moment: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the part a fitted point could not make
+    cop_offset: float = float("nan")  # m, distance of a fitted point from the measured COP (nan: no COP)
 
     @property
     def free_moment_norm(self) -> float:
-        return float(np.linalg.norm(self.free_moment))
+        """Magnitude of the free moment a fitted point needs beyond the GRF (0 for a measured COP)."""
+        return float(np.linalg.norm(self.fit_free_moment))
 
 
 def _check_vec(name: str, v, n: int = 3) -> np.ndarray:
@@ -61,6 +120,34 @@ def _check_vec(name: str, v, n: int = 3) -> np.ndarray:
     if a.shape != (n,) or not np.all(np.isfinite(a)):
         raise InputError(f"{name} must be {n} finite numbers, got {v!r}", column=name)
     return a
+
+
+def gravity_of(skeleton: Skeleton) -> np.ndarray:
+    """Gravity of the .osim (ground frame, m/s²)."""
+    g = skeleton.model.root.findtext("Model/gravity")
+    return np.array([float(v) for v in g.split()]) if g else np.array([0.0, -9.80665, 0.0])
+
+
+def knee_distal_bodies(skeleton: Skeleton) -> list[str]:
+    """Bodies distal to knee_r in the model tree, with mass."""
+    return [b for b, body in skeleton.model.bodies.items() if body.mass > 0 and skeleton.is_distal(b, "knee_r")]
+
+
+def leg_weights(skeleton: Skeleton, q: dict[str, float]) -> tuple:
+    """Weights of the bodies distal to the knee at pose q: ((body of the tibia group, point in its frame, force in
+    ground), ...). Bodies outside the tibia group (the menisci) are expressed in tibia_proximal_r at pose q."""
+    g = gravity_of(skeleton)
+    out = []
+    bodies = knee_distal_bodies(skeleton)
+    X = skeleton.body_transforms(q, bodies + ["tibia_proximal_r"])
+    for b in bodies:
+        body = skeleton.model.bodies[b]
+        c = np.asarray(body.mass_center, float)
+        if b in TIBIA_GROUP_BODIES:
+            out.append((b, c.copy(), body.mass * g))
+        else:
+            out.append(("tibia_proximal_r", X["tibia_proximal_r"].inverse().apply(X[b].apply(c)), body.mass * g))
+    return tuple(out)
 
 
 def knee_moments_of_loads(skeleton: Skeleton, q: dict[str, float], forces, points, free_moment=None) -> np.ndarray:
@@ -79,48 +166,74 @@ def _knee_moments(dirs, forces, points, free_moment=None) -> np.ndarray:
     return np.array([M @ dirs[c].w + Ft @ dirs[c].v for c in KNEE_ROT_COORDS])
 
 
-def grf_application_point(skeleton: Skeleton, q: dict[str, float], grf, knee_moments, *,
-                          tibia_weight: float = TIBIA_WEIGHT_N, foot_weight: float = FOOT_WEIGHT_N,
-                          sole_height: float = 0.0) -> GRFApplication:
-    """Point of application of ``grf`` (world, N) reproducing ``knee_moments`` (N·m, knee_flex/add/rot) at pose
-    ``q`` (coordinate values; missing coordinates at model defaults, pelvis rotations default 0)."""
+def place_leg_loads(skeleton: Skeleton, q: dict[str, float], inputs: LegLoadInputs, *,
+                    sole_height: float = 0.0) -> LegLoads:
+    """The loads on the leg below the knee at pose ``q`` (coordinate values incl. optional pelvis translations;
+    missing coordinates at model defaults, pelvis rotations default 0): weights, inertial wrench and the GRF at its
+    measured or fitted point (module docstring)."""
     if skeleton.root_body != "ground":
-        raise InputError("grf_application_point needs a Skeleton rooted at 'ground'", column="skeleton",
+        raise InputError("place_leg_loads needs a Skeleton rooted at 'ground'", column="skeleton",
                          allowed="Skeleton(model, root_body='ground')")
-    F = _check_vec("grf", grf)
-    tau = _check_vec("knee_moments", knee_moments)
-    for name, w in (("tibia_weight", tibia_weight), ("foot_weight", foot_weight)):
-        if not np.isfinite(w) or w < 0:
-            raise InputError(f"{name} = {w}", column=name, allowed=">= 0 N")
-    poses = skeleton.body_transforms(q, ["tibia_r", "calcn_r"])
+    q = {"pelvis_tilt": 0.0, "pelvis_list": 0.0, "pelvis_rot": 0.0, **q}
+    poses = skeleton.body_transforms(q, ["tibia_proximal_r", INERTIA_BODY, "calcn_r"])
     dirs = skeleton.coordinate_directions(q, "knee_r")
     o = dirs[KNEE_ROT_COORDS[0]].o
-    Wm = np.column_stack([dirs[c].w for c in KNEE_ROT_COORDS])
-    if abs(np.linalg.det(Wm)) < 1e-6:
-        raise InputError("knee coordinate axes are (nearly) singular: knee_add_r too close to +-90 deg",
-                         column="knee_add_r", allowed="|knee_add_r| < 80 deg")
-    M_net = np.linalg.solve(Wm.T, tau)
-    model = skeleton.model
-    com = [poses[b].apply(model.bodies[b].mass_center) for b in WEIGHT_BODIES]
-    weights = [np.array([0.0, -tibia_weight, 0.0]), np.array([0.0, -foot_weight, 0.0])]
-    b = -M_net - sum(np.cross(c - o, w) for c, w in zip(com, weights))
     X_c: Transform = poses["calcn_r"]
-    nF = float(np.linalg.norm(F))
-    if nF < 1e-6:
-        r = X_c.p.copy()
-        M_free = b
+    weights = leg_weights(skeleton, q)
+    point_forces = list(weights)
+    if np.any(inputs.inertial_force):
+        point_forces.append((INERTIA_BODY, np.zeros(3), inputs.inertial_force.copy()))
+    F = inputs.grf
+    fixed_free = inputs.inertial_moment.copy()
+    cop_world = None
+    if inputs.cop is not None:
+        cop_world = inputs.cop
+        d = float(np.linalg.norm(cop_world - X_c.p))
+        if d > MAX_COP_DISTANCE_M:
+            raise InputError(f"centre of pressure {np.round(cop_world, 3).tolist()} m is {d:.2f} m from the "
+                             "calcaneus origin at the prescribed pose: not under the foot (check the pelvis "
+                             "translations and the COP frame)", column="cop",
+                             allowed=f"within {MAX_COP_DISTANCE_M} m of the foot")
+        fixed_free = fixed_free + np.array([0.0, inputs.free_torque, 0.0])
+    fit_free = np.zeros(3)
+    if inputs.grf_point == "measured":
+        r = cop_world.copy()
     else:
-        Fh = F / nF
-        M_free = (b @ Fh) * Fh
-        r0 = o + np.cross(F, b - M_free) / nF ** 2
-        n = X_c.R[:, 1]
-        p_sole = X_c.apply(np.array([0.0, sole_height, 0.0]))
-        if abs(n @ F) > 1e-3 * nF:
-            lam = n @ (p_sole - r0) / (n @ F)
+        Wm = np.column_stack([dirs[c].w for c in KNEE_ROT_COORDS])
+        if abs(np.linalg.det(Wm)) < 1e-6:
+            raise InputError("knee coordinate axes are (nearly) singular: knee_add_r too close to +-90 deg",
+                             column="knee_add_r", allowed="|knee_add_r| < 80 deg")
+        M_net = np.linalg.solve(Wm.T, inputs.knee_moments)
+        b = -M_net - fixed_free
+        for body, x, w in point_forces:
+            b = b - np.cross(poses_of(skeleton, q, body, poses).apply(x) - o, w)
+        nF = float(np.linalg.norm(F))
+        if nF < 1e-6:
+            r = X_c.p.copy()
+            fit_free = b
         else:
-            lam = Fh @ (X_c.p - r0) / nF
-        r = r0 + lam * F
-    W_all = [F] + weights
-    P_all = [r] + com
-    tau_rep = -_knee_moments(dirs, W_all, P_all, M_free)
-    return GRFApplication(F, r, X_c.inverse().apply(r), M_free, tau, tau_rep)
+            Fh = F / nF
+            fit_free = (b @ Fh) * Fh
+            r0 = o + np.cross(F, b - fit_free) / nF ** 2
+            n = X_c.R[:, 1]
+            p_sole = X_c.apply(np.array([0.0, sole_height, 0.0]))
+            if abs(n @ F) > 1e-3 * nF:
+                lam = n @ (p_sole - r0) / (n @ F)
+            else:
+                lam = Fh @ (X_c.p - r0) / nF
+            r = r0 + lam * F
+    free = fixed_free + fit_free
+    forces = [F] + [w for _, _, w in point_forces]
+    points = [r] + [poses_of(skeleton, q, body, poses).apply(x) for body, x, _ in point_forces]
+    applied = -_knee_moments(dirs, forces, points, free)
+    return LegLoads(F.copy(), r, X_c.inverse().apply(r), free, tuple(point_forces), inputs.grf_point, applied,
+                    None if inputs.knee_moments is None else inputs.knee_moments.copy(), fit_free,
+                    float(np.linalg.norm(r - cop_world)) if (cop_world is not None and inputs.grf_point == "fitted")
+                    else float("nan"))
+
+
+def poses_of(skeleton: Skeleton, q: dict[str, float], body: str, known: dict[str, Transform]) -> Transform:
+    """Pose of ``body`` in ground (from ``known`` when there)."""
+    if body not in known:
+        known.update(skeleton.body_transforms(q, [body]))
+    return known[body]

@@ -22,9 +22,10 @@ Frames and unknowns
   tibia group, ``tau_i = w_i . M_o + v_i . F`` (o = tibia_proximal_r origin; :mod:`kneefmu.kinematics`).
 * Muscle knee moments: as the MS unit computes them (generalized force of the muscle forces on
   :data:`kneefmu.ms_model.KNEE_DISTAL`, i.e. tibia + foot + patella).
-* Loads: muscle tensions (N, along their current paths), the segment weights (world -y) at the tibia_r and calcn_r
-  centres of mass, the GRF (world) at a point fixed in calcn_r and a free moment (world), see
-  :mod:`kneefmu.external_loads`. Patella and meniscus weights are neglected.
+* Loads: muscle tensions (N, along their current paths), constant point forces (world) fixed in tibia-group bodies
+  (the weights of the bodies distal to the knee at their centres of mass, the inertial force at the tibia_r origin),
+  the GRF (world) at a point fixed in calcn_r and a free moment (world), see :mod:`kneefmu.external_loads`. The
+  patella's weight is neglected (it is a child of the femur in the model tree, as in the inverse dynamics).
 
 Jacobian parts
 --------------
@@ -50,7 +51,7 @@ import numpy as np
 
 from .contact import ContactPair, ContactResult, load_contact_pairs, load_contact_surfaces
 from .errors import InputError, ModelError
-from .external_loads import WEIGHT_BODIES
+from .external_loads import TIBIA_GROUP_BODIES
 from .kinematics import Skeleton, joint_local_transform
 from .ligaments import LigamentBundle, bundle_force, load_ligament_bundles
 from .ms_model import KNEE_DISTAL, load_muscle_table
@@ -76,7 +77,7 @@ DOF_LABELS = (["tibia F" + a for a in "xyz"] + [f"{g} {k}{a}" for g in ("patella
               "meniscus_lateral") for k in ("M", "F") for a in "xyz"])
 PRESCRIBED_COORDS = ("knee_flex_r", "knee_add_r", "knee_rot_r", "hip_flex_r", "hip_add_r", "hip_rot_r",
                      "ankle_flex_r", "pelvis_tilt", "pelvis_list", "pelvis_rot")
-TIBIA_BODIES = ("tibia_proximal_r", "tibia_r", "talus_r", "calcn_r", "toes_r")
+TIBIA_BODIES = TIBIA_GROUP_BODIES
 KNEE_ROT = ("knee_flex_r", "knee_add_r", "knee_rot_r")
 
 
@@ -138,14 +139,15 @@ class KneeState:
 
 @dataclass
 class KneeLoads:
-    """Loads on the knee (world = ground frame). ``muscle_forces``: osim name or table abbreviation -> tension, N."""
+    """Loads on the knee (world = ground frame). ``muscle_forces``: osim name or table abbreviation -> tension, N;
+    ``grf`` at ``grf_point_calcn`` (calcn_r frame); ``free_moment`` on the tibia group (world); ``point_forces``:
+    constant forces (world) at points fixed in tibia-group bodies (:func:`kneefmu.external_loads.place_leg_loads`)."""
 
     muscle_forces: dict[str, float] = field(default_factory=dict)
     grf: np.ndarray = field(default_factory=lambda: np.zeros(3))
     grf_point_calcn: np.ndarray = field(default_factory=lambda: np.zeros(3))
     free_moment: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    tibia_weight: float = 0.0
-    foot_weight: float = 0.0
+    point_forces: tuple = ()  # ((tibia-group body, point in its frame, force in world), ...): weights, inertial force
     extra_tibia_force: np.ndarray = field(default_factory=lambda: np.zeros(3))  # femur frame, at tibia origin
 
 
@@ -489,10 +491,11 @@ class KneeModel:
         # external loads on the tibia group (constant directions; the tibia does not rotate: no Jacobian term)
         Rw = self.R_world_fd.T
         ext = []
-        down = Rw @ np.array([0.0, -1.0, 0.0])
-        for body, w in zip(WEIGHT_BODIES, (loads.tibia_weight, loads.foot_weight)):
-            if w:
-                ext.append((poses[body].apply(self.model.bodies[body].mass_center), scale * w * down))
+        for body, x, fw in loads.point_forces:
+            if BODY_GROUP.get(body) != "tibia":
+                raise InputError(f"point force on {body!r}: only bodies of the tibia group carry external loads",
+                                 column="point_forces", allowed=", ".join(TIBIA_BODIES))
+            ext.append((poses[body].apply(np.asarray(x, float)), scale * (Rw @ np.asarray(fw, float))))
         if np.any(loads.grf):
             ext.append((poses["calcn_r"].apply(np.asarray(loads.grf_point_calcn, float)),
                         scale * (Rw @ np.asarray(loads.grf, float))))

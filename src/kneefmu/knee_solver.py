@@ -44,7 +44,7 @@ import numpy as np
 
 from .contact import PAIR_KEYS, TF_PAIR, TF_SPLIT
 from .errors import ConvergenceError, InputError
-from .knee_model import DOF_LABELS, Assembly, KneeLoads, KneeModel, KneeState
+from .knee_model import BODY_GROUP, DOF_LABELS, Assembly, KneeLoads, KneeModel, KneeState
 from .ligaments import group_forces
 from .ms_model import KNEE_DISTAL
 
@@ -84,6 +84,39 @@ class ContactSummary:
     pair: str
 
 
+#: total tibial load per compartment: the contact compartments (keys of KneeSolution.contact) whose forces on the
+#: tibia add up to it: femoral cartilage on tibial cartilage of that side, and the meniscus of that side on the
+#: tibial cartilage ('tib' = both sides)
+TIBIAL_LOADS = {"tib_med": ("tf_medial", "mt_med"), "tib_lat": ("tf_lateral", "mt_lat"),
+                "tib": ("tf_medial", "tf_lateral", "mt_med", "mt_lat")}
+
+
+@dataclass
+class TibialLoad:
+    """Total contact load on the tibial plateau of one compartment: vector sum of the forces on the tibia from the
+    femoral cartilage and from the meniscus (femur_distal_r frame, force on the tibia). The meniscus attachments
+    (horn and coronary ligaments) are not contact and not in it."""
+
+    force: np.ndarray
+    magnitude: float
+    parts: dict[str, np.ndarray]  # contact compartment -> its force on the tibia (a meniscus-tibia compartment's
+    # ContactSummary.force acts on the meniscus, its casting body: negated here)
+
+
+def tibial_loads(contact: dict[str, ContactSummary], tibia_sign: dict[str, float]) -> dict[str, TibialLoad]:
+    """TIBIAL_LOADS from the compartment summaries; ``tibia_sign[key]`` = +1 when the compartment's force acts on
+    the tibia (tibia = casting body), -1 when on the other body (tibia = target). A load whose compartments are not
+    all in the model (e.g. a meniscus pair with appliesForce false) is left out."""
+    out = {}
+    for name, keys in TIBIAL_LOADS.items():
+        if any(k not in contact or k not in tibia_sign for k in keys):
+            continue
+        parts = {k: tibia_sign[k] * contact[k].force for k in keys}
+        F = np.sum(list(parts.values()), axis=0)
+        out[name] = TibialLoad(F, float(np.linalg.norm(F)), parts)
+    return out
+
+
 @dataclass
 class KneeSolution:
     coordinates: dict[str, float]  # knee_tx/ty/tz_r, pf_*, meniscus_* (m, rad)
@@ -104,6 +137,7 @@ class KneeSolution:
     assembly: Assembly = field(repr=False, default=None)
     prescribed: dict[str, float] | None = None  # the prescribed pose solved for (set_prescribed form, rad)
     loads: KneeLoads | None = field(repr=False, default=None)  # the loads solved for (warm-start continuation)
+    tibial: dict[str, TibialLoad] = field(default_factory=dict)  # TIBIAL_LOADS: 'tib_med', 'tib_lat', 'tib'
 
 
 def _worst(r: np.ndarray, tol_f: float, tol_m: float) -> tuple[str, str, float]:
@@ -242,7 +276,7 @@ def newton(model: KneeModel, s: KneeState, loads: KneeLoads, scale: float, tol_f
 
 
 def _blend_loads(model: KneeModel, l0: KneeLoads, l1: KneeLoads, t: float) -> KneeLoads:
-    """Loads (1-t) l0 + t l1 (muscle forces by osim name, GRF point blended too)."""
+    """Loads (1-t) l0 + t l1 (muscle forces by osim name, point forces by body and point, GRF point blended too)."""
     m0 = {model.muscle_name(k): float(v) for k, v in l0.muscle_forces.items()}
     m1 = {model.muscle_name(k): float(v) for k, v in l1.muscle_forces.items()}
     mf = {k: (1.0 - t) * m0.get(k, 0.0) + t * m1.get(k, 0.0) for k in set(m0) | set(m1)}
@@ -250,9 +284,13 @@ def _blend_loads(model: KneeModel, l0: KneeLoads, l1: KneeLoads, t: float) -> Kn
     def b(x0, x1):
         return (1.0 - t) * np.asarray(x0, float) + t * np.asarray(x1, float)
 
+    p0 = {(body, tuple(np.round(x, 12))): np.asarray(f, float) for body, x, f in l0.point_forces}
+    p1 = {(body, tuple(np.round(x, 12))): np.asarray(f, float) for body, x, f in l1.point_forces}
+    zero = np.zeros(3)
+    pf = tuple((body, np.array(x), b(p0.get((body, x), zero), p1.get((body, x), zero)))
+               for body, x in dict.fromkeys(list(p0) + list(p1)))
     return KneeLoads(mf, b(l0.grf, l1.grf), b(l0.grf_point_calcn, l1.grf_point_calcn),
-                     b(l0.free_moment, l1.free_moment), float(b(l0.tibia_weight, l1.tibia_weight)),
-                     float(b(l0.foot_weight, l1.foot_weight)), b(l0.extra_tibia_force, l1.extra_tibia_force))
+                     b(l0.free_moment, l1.free_moment), pf, b(l0.extra_tibia_force, l1.extra_tibia_force))
 
 
 def _homotopy(model, coords0: dict, pose0: dict, loads0: KneeLoads, pose1: dict, loads1: KneeLoads,
@@ -451,15 +489,22 @@ def build_solution(model: KneeModel, s: KneeState, a: Assembly, loads: KneeLoads
                 names[(mi, k)] = f"{osim_name}/{path.path.points[k].name}"
     # contact per compartment
     contact = {}
+    tibia_sign = {}  # compartment -> +1 if its force (on the casting body) is on the tibia, -1 if the tibia is target
     for pair in model.contact_pairs:
         res = a.contact[pair.name]
         XC, XT = poses[pair.casting.body], poses[pair.target.body]
         allm = np.ones(pair.casting.mesh.n_faces, dtype=bool)
+        keys = [PAIR_KEYS.get(pair.name, pair.name)]
         if pair.name == TF_PAIR:
             z = pair.casting.mesh.centroids[:, 2]
             contact[TF_SPLIT[0]] = _summary(pair.name, res, pair, z < 0, XT, XC)
             contact[TF_SPLIT[1]] = _summary(pair.name, res, pair, z >= 0, XT, XC)
-        contact[PAIR_KEYS.get(pair.name, pair.name)] = _summary(pair.name, res, pair, allm, XT, XC)
+            keys += list(TF_SPLIT)
+        contact[keys[0]] = _summary(pair.name, res, pair, allm, XT, XC)
+        sign = (1.0 if BODY_GROUP[pair.casting.body] == "tibia" else
+                -1.0 if BODY_GROUP[pair.target.body] == "tibia" else 0.0)
+        if sign:
+            tibia_sign.update(dict.fromkeys(keys, sign))
     fb = {n: float(f) for n, f in zip(model.ligament_names, a.ligament_forces)}
     strains = {n: float(L / L0 - 1.0) for n, L, L0 in zip(model.ligament_names, a.ligament_lengths, model._L0)}
     fmax = max(float(np.linalg.norm(a.residual[f0:f1])) for _, (f0, f1), _ in _BODIES)
@@ -467,4 +512,4 @@ def build_solution(model: KneeModel, s: KneeState, a: Assembly, loads: KneeLoads
     return KneeSolution(coords, s, -a.tibia_tau, a.muscle_tau.copy(), ins, names, contact, fb,
                         group_forces(model.ligament_names, a.ligament_forces), strains, a.residual.copy(), fmax,
                         mmax, iters, elapsed, a, prescribed=dict(prescribed) if prescribed is not None else None,
-                        loads=loads)
+                        loads=loads, tibial=tibial_loads(contact, tibia_sign))

@@ -2,9 +2,10 @@
 
 This is the layer the knee FMU and the orchestrator call (no FMI machinery). Per solve:
 
-1. place the GRF: the point on the foot's sole where the GRF, with the weights of lower leg and foot, reproduces
-   the reported (inverse-dynamics) knee moments, plus the smallest free moment when the three cannot all be
-   matched (:func:`kneefmu.external_loads.grf_application_point`);
+1. place the external loads on the leg below the knee (:func:`kneefmu.external_loads.place_leg_loads`): the GRF at
+   the measured centre of pressure with the measured free moment (default), or at the point of the sole where it
+   reproduces given net knee moments (``grf_point="fitted"``, for inputs without a COP); the weights of the bodies
+   distal to the knee and, when given, their inertial (d'Alembert) wrench;
 2. solve the quasi-static equilibrium of tibia translations, patella and menisci
    (:func:`kneefmu.knee_solver.solve_knee`), warm-started from a previous solution;
 3. return the :class:`kneefmu.knee_solver.KneeSolution` (unbalanced moments, muscle moments, deformed insertions,
@@ -21,7 +22,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .errors import InputError
-from .external_loads import FOOT_WEIGHT_N, TIBIA_WEIGHT_N, GRFApplication, grf_application_point
+from .external_loads import POSE_TRANSLATIONS, LegLoadInputs, LegLoads, place_leg_loads
 from .knee_model import KneeLoads, KneeModel
 from .knee_solver import KneeSolution, solve_knee
 
@@ -39,14 +40,13 @@ POSE_INPUTS = ("hip_flex_r", "hip_add_r", "hip_rot_r", "knee_flex_r", "knee_add_
 @dataclass
 class KneeUnitResult:
     solution: KneeSolution
-    grf: GRFApplication
+    external: LegLoads
     rotations: tuple[float, float] | None = None  # (knee_add_r, knee_rot_r) solved when free_rotations, rad
 
 
 class KneeUnit:
     def __init__(self, model: KneeModel | None = None, *, contact_law: str = "osim", fidelity: str = "ef",
-                 tol_force: float = 1e-3, tol_moment: float = 1e-4, max_iterations: int = 40,
-                 tibia_weight: float = TIBIA_WEIGHT_N, foot_weight: float = FOOT_WEIGHT_N):
+                 tol_force: float = 1e-3, tol_moment: float = 1e-4, max_iterations: int = 40):
         if fidelity not in FIDELITIES:
             raise InputError(f"fidelity {fidelity!r} is not available", column="fidelity",
                              allowed=", ".join(FIDELITIES))
@@ -58,10 +58,9 @@ class KneeUnit:
                 pair.spec = replace(pair.spec, law=contact_law)
         self.contact_law = contact_law
         self.tol_force, self.tol_moment, self.max_iterations = tol_force, tol_moment, int(max_iterations)
-        self.tibia_weight, self.foot_weight = tibia_weight, foot_weight
         self.muscles = list(self.model.muscle_paths)  # osim names of the knee-crossing muscles
 
-    def solve_free_rotations(self, pose: dict[str, float], muscle_forces: dict[str, float], grf, knee_moments,
+    def solve_free_rotations(self, pose: dict[str, float], muscle_forces: dict[str, float], loads: LegLoadInputs,
                              initial: KneeSolution | dict | None = None, *,
                              tolerance: float = FREE_ROT_TOLERANCE, max_iterations: int = 30) -> KneeUnitResult:
         """Like :meth:`solve`, but knee ab/adduction and rotation are unknowns too (flexion stays prescribed): they
@@ -83,8 +82,8 @@ class KneeUnit:
         def at(x, warm):
             nonlocal solves
             solves += 1
-            r = self.solve(dict(pose, knee_add_r=float(x[0]), knee_rot_r=float(x[1])), muscle_forces, grf,
-                           knee_moments, initial=warm)
+            r = self.solve(dict(pose, knee_add_r=float(x[0]), knee_rot_r=float(x[1])), muscle_forces, loads,
+                           initial=warm)
             return r.solution.unbalanced_moments[1:].copy(), r
 
         def fd_jacobian(x, u, res):
@@ -135,13 +134,14 @@ class KneeUnit:
         res.rotations = (float(x[0]), float(x[1]))
         return res
 
-    def solve(self, pose: dict[str, float], muscle_forces: dict[str, float], grf, knee_moments,
+    def solve(self, pose: dict[str, float], muscle_forces: dict[str, float], loads: LegLoadInputs,
               initial: KneeSolution | dict | None = None) -> KneeUnitResult:
-        """``pose``: the 7 prescribed angles (rad, :data:`POSE_INPUTS`; pelvis_* optional); ``muscle_forces``: osim name
-        -> tension (N) of knee-crossing muscles (missing = 0); ``grf`` (3,) N, ground frame; ``knee_moments`` (3,) N·m,
-        the inverse-dynamics knee_flex/add/rot moments the GRF point must reproduce."""
+        """``pose``: the 7 prescribed angles (rad, :data:`POSE_INPUTS`; pelvis_tilt/list/rot (rad) and
+        pelvis_tx/ty/tz (m, place the leg in ground for the COP) optional); ``muscle_forces``: osim name -> tension (N)
+        of knee-crossing muscles (missing = 0); ``loads``: GRF, COP, free moment, inertial loads (ground frame) or the
+        net knee moments of a fitted GRF point (:class:`kneefmu.external_loads.LegLoadInputs`)."""
         for name in pose:
-            if name not in POSE_INPUTS + ("pelvis_tilt", "pelvis_list", "pelvis_rot"):
+            if name not in POSE_INPUTS + ("pelvis_tilt", "pelvis_list", "pelvis_rot") + POSE_TRANSLATIONS:
                 raise InputError(f"unknown pose input {name!r}", column=name, allowed=", ".join(POSE_INPUTS))
         for name, f in muscle_forces.items():
             if name not in self.model.muscle_paths and name not in self.model.muscle_abbrev:
@@ -149,14 +149,15 @@ class KneeUnit:
                                  allowed=", ".join(self.muscles))
             if not np.isfinite(f) or f < 0:
                 raise InputError(f"muscle force {name} = {f}", column=name, allowed="finite, >= 0 N")
-        self.model.set_prescribed(pose)
-        app = grf_application_point(self.model.skeleton, self.model.prescribed, grf, knee_moments,
-                                    tibia_weight=self.tibia_weight, foot_weight=self.foot_weight)
-        loads = KneeLoads(muscle_forces=dict(muscle_forces), grf=app.grf, grf_point_calcn=app.point_calcn,
-                          free_moment=app.free_moment, tibia_weight=self.tibia_weight, foot_weight=self.foot_weight)
-        sol = solve_knee(self.model, pose, loads, initial, tol_force=self.tol_force, tol_moment=self.tol_moment,
-                         max_iter=self.max_iterations)
-        return KneeUnitResult(sol, app)
+        angles = {k: v for k, v in pose.items() if k not in POSE_TRANSLATIONS}
+        self.model.set_prescribed(angles)
+        placed = place_leg_loads(self.model.skeleton, {**self.model.prescribed,
+                                                       **{k: pose[k] for k in POSE_TRANSLATIONS if k in pose}}, loads)
+        knee_loads = KneeLoads(muscle_forces=dict(muscle_forces), grf=placed.grf, grf_point_calcn=placed.point_calcn,
+                               free_moment=placed.free_moment, point_forces=placed.point_forces)
+        sol = solve_knee(self.model, angles, knee_loads, initial, tol_force=self.tol_force,
+                         tol_moment=self.tol_moment, max_iter=self.max_iterations)
+        return KneeUnitResult(sol, placed)
 
 
 def trust_region_step(J: np.ndarray, u: np.ndarray, radius: float) -> np.ndarray:
@@ -194,6 +195,7 @@ def passive_neutral_rotations(unit: KneeUnit, flexion: float, *, base_pose: dict
     This is the model's own passive path, used where no measured secondary rotations exist (the stair-ascent
     reconstruction): prescribing rotations away from it costs about 5 N·m per degree of varus unloaded."""
     pose = dict(base_pose or {}, knee_flex_r=flexion, knee_add_r=start[0], knee_rot_r=start[1])
-    res = unit.solve_free_rotations(pose, {}, np.zeros(3), np.zeros(3), initial=initial, tolerance=tolerance,
+    unloaded = LegLoadInputs(np.zeros(3), knee_moments=np.zeros(3), grf_point="fitted")
+    res = unit.solve_free_rotations(pose, {}, unloaded, initial=initial, tolerance=tolerance,
                                     max_iterations=max_iterations)
     return res.rotations[0], res.rotations[1], res.solution

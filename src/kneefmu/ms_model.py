@@ -1,4 +1,9 @@
-"""The musculoskeletal (MS) model: 34 muscle paths of the right leg, their lengths, moment arms and passive forces.
+"""The musculoskeletal (MS) model: the muscle paths of the right leg, their lengths, moment arms and passive forces.
+
+Muscle set: a table of muscles (:func:`load_muscle_table`), by default the source study's 34 muscles
+(``models/ms/muscles_34.csv``); the shipped set ``"extended"`` adds the 9 smith2019 ankle and foot muscles the 34
+lack (tibialis anterior and posterior, peronei, long toe flexors and extensors; ``models/ms/muscles_extended.csv``,
+whose first 34 rows are the 34). Any table with the same columns may be given by path.
 
 Equilibrium DOFs (rows of the moment-arm matrix R, in this order): ``hip_flex_r, hip_add_r, hip_rot_r,
 knee_flex_r, knee_add_r, knee_rot_r, ankle_flex_r``. Each row is the generalized force per unit muscle tension
@@ -30,7 +35,7 @@ from .kinematics import Skeleton
 from .muscle_mechanics import PassiveForceModel
 from .osim import OsimModel, load_osim
 from .paths import PathGeometry, PathModel
-from .resources import default_muscle_table_path, default_osim_path
+from .resources import DEFAULT_MUSCLE_SET, MUSCLE_SETS, default_muscle_table_path, default_osim_path, muscle_set_path
 from .transforms import Transform
 from .wrapping import parse_wrap_objects
 
@@ -64,12 +69,18 @@ class MuscleEntry:
 
 
 def load_muscle_table(path: str | Path | None = None) -> list[MuscleEntry]:
-    """Read the muscle table (abbrev, osim_name, pcsa_mm2, group, crosses; '#' comments)."""
-    path = Path(path) if path is not None else default_muscle_table_path()
+    """Read the muscle table (abbrev, osim_name, pcsa_mm2, group, crosses; '#' comments). ``path``: a file, or the
+    name of a shipped muscle set (:data:`kneefmu.resources.MUSCLE_SETS`: "34", "extended"); default "34"."""
+    if path is None:
+        path = default_muscle_table_path()
+    elif isinstance(path, str) and path in MUSCLE_SETS:
+        path = muscle_set_path(path)
+    path = Path(path)
     try:
         lines = [(n, ln) for n, ln in enumerate(path.read_text().splitlines(), 1) if ln.strip() and not ln.startswith("#")]
     except OSError as exc:
-        raise InputError(f"cannot read muscle table: {exc}", source=str(path)) from exc
+        raise InputError(f"cannot read muscle table: {exc}", source=str(path),
+                         allowed="a muscle table file or a shipped muscle set: " + ", ".join(MUSCLE_SETS)) from exc
     reader = csv.DictReader([ln for _, ln in lines])
     need = ["abbrev", "osim_name", "pcsa_mm2", "group", "crosses"]
     missing = [c for c in need if c not in (reader.fieldnames or [])]
@@ -102,12 +113,16 @@ class MSState:
 
 
 class MusculoskeletalModel:
-    """The 34-muscle right-leg model on the shipped (or a user's) .osim file."""
+    """The right-leg muscle model on the shipped (or a user's) .osim file.
+
+    ``muscle_table``: a shipped muscle set name ("34", the default, or "extended") or the path of a muscle table;
+    kept as ``muscle_set`` (the name, or the path as text)."""
 
     def __init__(self, osim: str | Path | OsimModel | None = None, muscle_table: str | Path | None = None,
                  sigma_max: float = DEFAULT_SIGMA_MAX):
         self.model = osim if isinstance(osim, OsimModel) else load_osim(osim or default_osim_path())
         self.skeleton = Skeleton(self.model)
+        self.muscle_set = DEFAULT_MUSCLE_SET if muscle_table is None else str(muscle_table)
         self.table = load_muscle_table(muscle_table)
         wraps = parse_wrap_objects(self.model.root)
         self.paths: list[PathModel] = []

@@ -1,11 +1,15 @@
-"""The musculoskeletal unit: pose + required joint moments (+ deformed insertions) -> the 34 muscle forces.
+"""The musculoskeletal unit: pose + required joint moments (+ deformed insertions) -> the muscle forces of the set.
 
 It evaluates :class:`kneefmu.ms_model.MusculoskeletalModel` at the pose (moment arms R, passive forces F_p) and solves
 the static optimisation (:class:`kneefmu.static_optimization.StaticOptimizer`), warm-started from its last optimal
 solution. This is what the MS FMU and the orchestrator call; it holds no FMI machinery.
 
+Muscle set: the default 34 muscles, or ``muscle_table="extended"`` (the 34 + the ankle and foot muscles, tibialis
+anterior included) or a table path, see :mod:`kneefmu.ms_model`.
+
 Reserve actuators (optional, off by default): the 34-muscle set has no ankle dorsiflexor, so an inverse-dynamics
-dorsiflexion moment (early stance, toe-off) cannot be balanced and the optimisation is infeasible. A user may add,
+dorsiflexion moment (early stance, toe-off) cannot be balanced and the optimisation is infeasible (the extended set
+has dorsiflexors and needs no reserve). A user may add,
 per DOF, a one-directional reserve actuator: an ideal moment generator of capacity ``C`` (N·m) acting in one
 direction, entered in the optimisation exactly like a muscle of "PCSA" ``C / sigma_max`` with a moment arm of ±1
 (so its cost is (moment/C)^3 · sigma_max^3, the same as a muscle at the same activation). Its moment is always
@@ -16,6 +20,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -60,14 +65,19 @@ class MSUnitResult:
 class MusculoskeletalUnit:
     def __init__(self, model: MusculoskeletalModel | None = None, *, sigma_max: float = DEFAULT_SIGMA_MAX,
                  tolerance: float = DEFAULT_MOMENT_TOLERANCE, reserves: dict[str, float] | None = None,
-                 released_dofs: tuple[str, ...] = ()):
+                 released_dofs: tuple[str, ...] = (), muscle_table: str | Path | None = None):
         """``reserves``: DOF name -> signed capacity in N·m (e.g. {"ankle_flex_r": +50.0}: up to 50 N·m of
         dorsiflexion); the sign gives the only direction the reserve may act in. ``released_dofs``: DOFs whose
         moment equation is not imposed (the knee's ab/adduction and rotation when the knee unit solves those
-        rotations at zero unbalanced moment: the joint, not the muscles, carries those moments)."""
+        rotations at zero unbalanced moment: the joint, not the muscles, carries those moments).
+        ``muscle_table``: muscle set name ("34", "extended") or table path of the model built when ``model`` is
+        None (default "34"); with a given ``model`` it must be that model's set."""
         if model is None:
-            model = MusculoskeletalModel(sigma_max=sigma_max)
-        elif model.sigma_max != sigma_max:
+            model = MusculoskeletalModel(muscle_table=muscle_table, sigma_max=sigma_max)
+        if muscle_table is not None and str(muscle_table) != model.muscle_set:
+            raise InputError(f"model built with muscle set {model.muscle_set!r}, unit asked for {muscle_table!r}",
+                             column="muscle_set")
+        if model.sigma_max != sigma_max:
             raise InputError(f"model built with sigma_max {model.sigma_max} Pa, unit asked for {sigma_max} Pa",
                              column="sigma_max")
         if not np.isfinite(tolerance) or tolerance <= 0:

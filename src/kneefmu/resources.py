@@ -5,6 +5,8 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
+from .errors import InputError
+
 
 def models_dir() -> Path:
     return Path(str(resources.files("kneefmu_models")))
@@ -18,8 +20,21 @@ def default_geometry_dir() -> Path:
     return models_dir() / "smith2019" / "Geometry"
 
 
+#: shipped muscle sets: name -> table under models/ms/ ("34": the source study's 34 muscles, the default;
+#: "extended": the 34 + the smith2019 ankle and foot muscles they lack, see the table's header)
+MUSCLE_SETS = {"34": "muscles_34.csv", "extended": "muscles_extended.csv"}
+DEFAULT_MUSCLE_SET = "34"
+
+
+def muscle_set_path(name: str = DEFAULT_MUSCLE_SET) -> Path:
+    """Table of a shipped muscle set (:data:`MUSCLE_SETS`)."""
+    if name not in MUSCLE_SETS:
+        raise InputError(f"unknown muscle set {name!r}", column="muscle_set", allowed=", ".join(MUSCLE_SETS))
+    return models_dir() / "ms" / MUSCLE_SETS[name]
+
+
 def default_muscle_table_path() -> Path:
-    return models_dir() / "ms" / "muscles_34.csv"
+    return muscle_set_path(DEFAULT_MUSCLE_SET)
 
 
 def gait_input_path(activity: str) -> Path:

@@ -45,7 +45,8 @@ from .errors import InputError
 from .gait_io import OpenSimTable, read_csv_table, read_opensim_table, write_csv_table
 
 __all__ = [
-    "ANGLES", "MOMENTS", "GRF", "COP", "KNEE_TRANSLATIONS", "PELVIS", "FREE_MOMENT", "ANGLE_RANGES_DEG",
+    "ANGLES", "MOMENTS", "GRF", "COP", "KNEE_TRANSLATIONS", "PELVIS", "PELVIS_TRANSLATIONS", "LEG_INERTIA",
+    "FREE_MOMENT", "ANGLE_RANGES_DEG",
     "DEFAULT_MASS_KG", "GRAVITY", "PROVENANCE_KINDS", "Provenance", "Keypoint", "StanceInputs",
     "load_stance_csv", "save_stance_csv", "from_opensim", "resample", "scale_to_mass", "normalise",
     "reconstruct_curve", "detect_stance",
@@ -58,6 +59,12 @@ GRF: tuple[str, ...] = ("grf_r_vx", "grf_r_vy", "grf_r_vz")
 COP: tuple[str, ...] = ("cop_r_px", "cop_r_py", "cop_r_pz")
 KNEE_TRANSLATIONS: tuple[str, ...] = ("knee_tx_r", "knee_ty_r", "knee_tz_r")
 PELVIS: tuple[str, ...] = ("pelvis_tilt", "pelvis_list", "pelvis_rot")
+PELVIS_TRANSLATIONS: tuple[str, ...] = ("pelvis_tx", "pelvis_ty", "pelvis_tz")
+#: d'Alembert force (N, ground axes, at the tibia_r origin) and moment (N·m, ground axes, about it) of the bodies
+#: distal to the knee (kneefmu.inverse_dynamics): the inertial loads the knee unit applies.
+LEG_INERTIA: tuple[str, ...] = ("leg_inertial_fx", "leg_inertial_fy", "leg_inertial_fz", "leg_inertial_mx",
+                                "leg_inertial_my", "leg_inertial_mz")
+PELVIS_TRANSLATION_RANGE_M = (-100.0, 100.0)
 PELVIS_RANGE_DEG = (-90.0, 90.0)
 FREE_MOMENT = "grf_r_ty"
 ANGLE_RANGES_DEG: dict[str, tuple[float, float]] = {
@@ -130,6 +137,8 @@ class StanceInputs:
     knee_translations: np.ndarray | None = None
     free_moment: np.ndarray | None = None
     pelvis: np.ndarray | None = None
+    pelvis_translations: np.ndarray | None = None
+    leg_inertia: np.ndarray | None = None
     time: np.ndarray | None = None
     normalised: bool = False
     provenance: dict[str, Provenance] = field(default_factory=dict)
@@ -149,6 +158,10 @@ class StanceInputs:
             self.knee_translations = _as2d(self.knee_translations, n, 3, "knee_translations")
         if self.pelvis is not None:
             self.pelvis = _as2d(self.pelvis, n, 3, "pelvis")
+        if self.pelvis_translations is not None:
+            self.pelvis_translations = _as2d(self.pelvis_translations, n, 3, "pelvis_translations")
+        if self.leg_inertia is not None:
+            self.leg_inertia = _as2d(self.leg_inertia, n, 6, "leg_inertia")
         if self.free_moment is not None:
             self.free_moment = _as2d(np.reshape(self.free_moment, (-1, 1)), n, 1, FREE_MOMENT)[:, 0]
         if self.time is not None:
@@ -168,7 +181,8 @@ class StanceInputs:
     def rows(self, idx: Sequence[int]) -> "StanceInputs":
         """The instants ``idx`` (row indices, increasing) of every per-instant array."""
         idx = np.asarray(idx, dtype=int)
-        per_instant = ("pct", "angles", "moments", "grf", "cop", "knee_translations", "free_moment", "time", "pelvis")
+        per_instant = ("pct", "angles", "moments", "grf", "cop", "knee_translations", "free_moment", "time", "pelvis",
+                       "pelvis_translations", "leg_inertia")
         return replace(self, **{k: None if getattr(self, k) is None else getattr(self, k)[idx] for k in per_instant})
 
     def quantities(self) -> list[str]:
@@ -176,6 +190,8 @@ class StanceInputs:
         q = list(ANGLES)
         if self.pelvis is not None:
             q += PELVIS
+        if self.pelvis_translations is not None:
+            q += PELVIS_TRANSLATIONS
         if self.knee_translations is not None:
             q += KNEE_TRANSLATIONS
         q += list(MOMENTS) + list(GRF)
@@ -183,12 +199,15 @@ class StanceInputs:
             q += COP
         if self.free_moment is not None:
             q.append(FREE_MOMENT)
+        if self.leg_inertia is not None:
+            q += LEG_INERTIA
         return q
 
     def column(self, name: str) -> np.ndarray:
         """One quantity in internal units (rad, m, N·m or N·m/kg, N or BW)."""
         for names, arr in ((ANGLES, self.angles), (MOMENTS, self.moments), (GRF, self.grf),
-                           (COP, self.cop), (KNEE_TRANSLATIONS, self.knee_translations), (PELVIS, self.pelvis)):
+                           (COP, self.cop), (KNEE_TRANSLATIONS, self.knee_translations), (PELVIS, self.pelvis),
+                           (PELVIS_TRANSLATIONS, self.pelvis_translations), (LEG_INERTIA, self.leg_inertia)):
             if name in names:
                 if arr is None:
                     break
@@ -243,6 +262,13 @@ class StanceInputs:
                 if out.size:
                     raise InputError(f"pelvis angle {deg[out[0]]:.3f} deg", source=source, line=line(out[0]),
                                      column=a, allowed=f"{lo:g}..{hi:g} deg")
+        if self.pelvis_translations is not None:
+            lo, hi = PELVIS_TRANSLATION_RANGE_M
+            for j, a in enumerate(PELVIS_TRANSLATIONS):
+                out = np.flatnonzero((self.pelvis_translations[:, j] < lo) | (self.pelvis_translations[:, j] > hi))
+                if out.size:
+                    raise InputError(f"pelvis translation {self.pelvis_translations[out[0], j]:g} m", source=source,
+                                     line=line(out[0]), column=a, allowed=f"{lo:g}..{hi:g} m")
         if self.knee_translations is not None:
             lo, hi = TRANSLATION_RANGE_M
             for j, a in enumerate(KNEE_TRANSLATIONS):
@@ -266,11 +292,11 @@ class StanceInputs:
 def _units(q: str, normalised: bool) -> str:
     if q in ANGLES or q in PELVIS:
         return "deg"
-    if q in KNEE_TRANSLATIONS or q in COP:
+    if q in KNEE_TRANSLATIONS or q in COP or q in PELVIS_TRANSLATIONS:
         return "m"
-    if q in MOMENTS or q == FREE_MOMENT:
+    if q in MOMENTS or q == FREE_MOMENT or q in LEG_INERTIA[3:]:
         return "Nm_per_kg" if normalised else "Nm"
-    if q in GRF:
+    if q in GRF or q in LEG_INERTIA[:3]:
         return "BW" if normalised else "N"
     raise KeyError(q)
 
@@ -388,6 +414,7 @@ def load_stance_csv(path: str | Path) -> StanceInputs:
     time = t.column("time_s") if t.has("time_s") else None
     fields = dict(pct=t.column("pct_stance"), angles=angles, moments=moments, grf=grf, body_mass_kg=mass,
                   cop=group(COP), knee_translations=group(KNEE_TRANSLATIONS), pelvis=group(PELVIS),
+                  pelvis_translations=group(PELVIS_TRANSLATIONS), leg_inertia=group(LEG_INERTIA),
                   free_moment=free, time=time,
                   normalised=normalised, provenance=provenance, source="\n".join(source_lines),
                   keypoints=tuple(keypoints), notes=tuple(notes))
@@ -460,23 +487,31 @@ def detect_stance(grf_mot: str | Path, *, force_identifier: str = "ground_force_
     return float(hs), float(to)
 
 
-def from_opensim(ik_mot: str | Path, id_sto: str | Path, grf_mot: str | Path, heel_strike: float,
+def from_opensim(ik_mot: str | Path, id_sto: str | Path | None, grf_mot: str | Path, heel_strike: float,
                  toe_off: float, *, body_mass_kg: float, n_points: int = 101,
                  ext_loads: str | Path | None = None, body: str = "calcn_r",
                  force_identifier: str = "ground_force_2_v", point_identifier: str = "ground_force_2_p",
                  torque_identifier: str = "ground_torque_2_", coordinates: dict[str, str] | None = None,
                  moment_suffix: str = "_moment", grf_smoothing_s: float = 0.010,
                  knee_translations: bool = True, pelvis: bool = True, in_degrees: bool | None = None,
+                 cutoff_hz: float = 6.0, dynamic: bool = True, model=None,
                  source: str = "") -> StanceInputs:
-    """Build stance inputs from a user's OpenSim IK motion, ID storage and GRF motion files.
+    """Build stance inputs from a user's OpenSim IK motion, GRF motion and (optionally) ID storage files.
+
+    ``id_sto=None`` (recommended): the net joint moments are computed here by :mod:`kneefmu.inverse_dynamics`
+    (Newton–Euler on the shipped model, or ``model``, an :class:`kneefmu.osim.OsimModel`; IK low-pass filtered at
+    ``cutoff_hz`` with a zero-lag Butterworth; ``dynamic=False`` for quasi-static moments), the angles are the
+    filtered IK, and the inertial loads of the leg below the knee and the pelvis translations are added, so that
+    the knee unit applies exactly the loads the moments came from. With an ID file its moments are read instead:
+    they must be net joint moments (no ligament or contact force active in that ID).
 
     ``coordinates`` maps our quantity names (:data:`ANGLES`, :data:`KNEE_TRANSLATIONS`) to the file's labels
     (default: identical); the ID column of coordinate ``c`` is ``c + moment_suffix``. With ``ext_loads``
     (an OpenSim ExternalLoads XML) the plate applied to ``body`` gives the identifiers; otherwise
     ``force_identifier + 'x'/'y'/'z'`` etc. are used. The force and COP moments (F_y·p) are smoothed by a
     centred moving average of ``grf_smoothing_s`` (0 = none) and the COP is their ratio, which preserves the
-    moment of the smoothed force. Angles: IK values interpolated by cubic spline, converted to rad when the
-    header says ``inDegrees=yes`` (override with ``in_degrees``); ID by cubic spline; GRF linearly.
+    moment of the smoothed force. Angles (with an ID file): IK values interpolated by cubic spline, converted to rad
+    when the header says ``inDegrees=yes`` (override with ``in_degrees``); ID by cubic spline; GRF linearly.
     """
     if not toe_off > heel_strike:
         raise InputError(f"toe off {toe_off} s <= heel strike {heel_strike} s", column="toe_off")
@@ -484,10 +519,11 @@ def from_opensim(ik_mot: str | Path, id_sto: str | Path, grf_mot: str | Path, he
         raise InputError(f"n_points = {n_points}", column="n_points", allowed=">= 2")
     if ext_loads is not None:
         force_identifier, point_identifier, torque_identifier = _plate_identifiers(ext_loads, body)
-    cmap = {q: q for q in ANGLES + KNEE_TRANSLATIONS}
+    cmap = {q: q for q in ANGLES + KNEE_TRANSLATIONS + PELVIS + PELVIS_TRANSLATIONS}
     cmap.update(coordinates or {})
-    ik, idt, gr = read_opensim_table(ik_mot), read_opensim_table(id_sto), read_opensim_table(grf_mot)
-    for tab in (ik, idt, gr):
+    ik, gr = read_opensim_table(ik_mot), read_opensim_table(grf_mot)
+    idt = read_opensim_table(id_sto) if id_sto is not None else None
+    for tab in (ik, gr) + ((idt,) if idt is not None else ()):
         _check_window(tab, heel_strike, toe_off)
     deg = ik.in_degrees if in_degrees is None else in_degrees
     if deg is None:
@@ -495,20 +531,6 @@ def from_opensim(ik_mot: str | Path, id_sto: str | Path, grf_mot: str | Path, he
                          column="inDegrees")
     pct = np.linspace(0.0, 100.0, n_points)
     t = heel_strike + pct / 100.0 * (toe_off - heel_strike)
-
-    def spline(tab: OpenSimTable, label: str) -> np.ndarray:
-        return CubicSpline(tab.time, tab.column(label))(t)
-
-    angles = np.column_stack([spline(ik, cmap[q]) for q in ANGLES])
-    if deg:
-        angles = np.radians(angles)
-    kt = np.column_stack([spline(ik, cmap[q]) for q in KNEE_TRANSLATIONS]) if knee_translations else None
-    pel = None
-    if pelvis and all(ik.has(cmap.get(q, q)) for q in PELVIS):
-        pel = np.column_stack([spline(ik, cmap.get(q, q)) for q in PELVIS])
-        if deg:
-            pel = np.radians(pel)
-    moments = np.column_stack([spline(idt, cmap[q] + moment_suffix) for q in ANGLES])
 
     tg = gr.time
     dt = float(np.median(np.diff(tg)))
@@ -528,17 +550,63 @@ def from_opensim(ik_mot: str | Path, id_sto: str | Path, grf_mot: str | Path, he
                          column=force_identifier + "y", allowed="> 1 N within stance")
     cop = np.column_stack([np.interp(t, tg, m_x) / fy_t, np.interp(t, tg, py), np.interp(t, tg, m_z) / fy_t])
     free = np.interp(t, tg, tq)
+
+    has_pelvis = pelvis and all(ik.has(cmap[q]) for q in PELVIS)
+    has_pelvis_t = has_pelvis and all(ik.has(cmap[q]) for q in PELVIS_TRANSLATIONS)
+    leg_inertia = None
+    if idt is None:
+        from .inverse_dynamics import LegInverseDynamics, smooth_motion
+
+        idyn = LegInverseDynamics(model)
+        file_labels = {cmap[q]: q for q in cmap if ik.has(cmap[q])}
+        ours = [lab for lab in ik.labels if lab != "time"]
+        unknown = [lab for lab in ours if lab not in idyn.skeleton.coordinates and lab not in file_labels]
+        keep = [lab for lab in ours if lab not in unknown]
+        motion = smooth_motion(ik, in_degrees=deg, cutoff_hz=cutoff_hz, coordinates=keep, skeleton=idyn.skeleton)
+        # the model's names for the file's columns
+        motion.splines = {file_labels.get(lab, lab): sp for lab, sp in motion.splines.items()}
+        loads = idyn.solve(motion, t, grf, cop, free, dynamic=dynamic)
+        moments = loads.moments
+        leg_inertia = np.column_stack([loads.leg_inertial_force, loads.leg_inertial_moment])
+
+        def sample(names):
+            return motion.sample(t, names)
+        angles = sample(ANGLES)
+        kt = sample(KNEE_TRANSLATIONS) if knee_translations else None
+        pel = sample(PELVIS) if has_pelvis else None
+        pel_t = sample(PELVIS_TRANSLATIONS) if has_pelvis_t else None
+    else:
+        def spline(tab: OpenSimTable, label: str) -> np.ndarray:
+            return CubicSpline(tab.time, tab.column(label))(t)
+
+        angles = np.column_stack([spline(ik, cmap[q]) for q in ANGLES])
+        kt = np.column_stack([spline(ik, cmap[q]) for q in KNEE_TRANSLATIONS]) if knee_translations else None
+        pel = np.column_stack([spline(ik, cmap[q]) for q in PELVIS]) if has_pelvis else None
+        pel_t = np.column_stack([spline(ik, cmap[q]) for q in PELVIS_TRANSLATIONS]) if has_pelvis_t else None
+        if deg:
+            angles = np.radians(angles)
+            pel = None if pel is None else np.radians(pel)
+        moments = np.column_stack([spline(idt, cmap[q] + moment_suffix) for q in ANGLES])
     names = lambda p: f"{Path(p).name}"  # noqa: E731
-    ik_columns = ANGLES + (KNEE_TRANSLATIONS if kt is not None else ()) + (PELVIS if pel is not None else ())
-    prov = {q: Provenance("measured", f"inverse kinematics, {names(ik_mot)}") for q in ik_columns}
-    prov.update({q: Provenance("measured", f"inverse dynamics, {names(id_sto)}") for q in MOMENTS})
+    ik_columns = (ANGLES + (KNEE_TRANSLATIONS if kt is not None else ()) + (PELVIS if pel is not None else ())
+                  + (PELVIS_TRANSLATIONS if pel_t is not None else ()))
+    filt = f", {cutoff_hz:g} Hz zero-lag low-pass" if idt is None and cutoff_hz > 0 else ""
+    prov = {q: Provenance("measured", f"inverse kinematics, {names(ik_mot)}{filt}") for q in ik_columns}
+    if idt is not None:
+        prov.update({q: Provenance("measured", f"inverse dynamics, {names(id_sto)}") for q in MOMENTS})
+    else:
+        how = ("net joint moment, kneefmu.inverse_dynamics (Newton-Euler on the model, "
+               + ("dynamic" if dynamic else "quasi-static") + f") from {names(ik_mot)}{filt} and the force plate")
+        prov.update({q: Provenance("model", how) for q in MOMENTS})
+        prov.update({q: Provenance("model", "d'Alembert load of the bodies distal to the knee, kneefmu."
+                                   f"inverse_dynamics, from {names(ik_mot)}{filt}") for q in LEG_INERTIA})
     gdet = f"force plate ({force_identifier}*), {names(grf_mot)}, {grf_smoothing_s * 1000:g} ms moving average"
     prov.update({q: Provenance("measured", gdet) for q in GRF + COP + (FREE_MOMENT,)})
-    src = source or (f"OpenSim files {names(ik_mot)}, {names(id_sto)}, {names(grf_mot)}; "
-                     f"heel strike {heel_strike:.4f} s, toe off {toe_off:.4f} s")
+    files = ", ".join(names(p) for p in (ik_mot, id_sto, grf_mot) if p is not None)
+    src = source or (f"OpenSim files {files}; heel strike {heel_strike:.4f} s, toe off {toe_off:.4f} s")
     return StanceInputs(pct=pct, angles=angles, moments=moments, grf=grf, body_mass_kg=float(body_mass_kg),
-                        cop=cop, knee_translations=kt, pelvis=pel, free_moment=free, time=t, provenance=prov,
-                        source=src)
+                        cop=cop, knee_translations=kt, pelvis=pel, pelvis_translations=pel_t, leg_inertia=leg_inertia,
+                        free_moment=free, time=t, provenance=prov, source=src)
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -560,6 +628,7 @@ def resample(inputs: StanceInputs, pct: Iterable[float]) -> StanceInputs:
         return None if a is None else CubicSpline(inputs.pct, a, axis=0)(new)
     return replace(inputs, pct=new, angles=rs(inputs.angles), moments=rs(inputs.moments), grf=rs(inputs.grf),
                    cop=rs(inputs.cop), knee_translations=rs(inputs.knee_translations), pelvis=rs(inputs.pelvis),
+                   pelvis_translations=rs(inputs.pelvis_translations), leg_inertia=rs(inputs.leg_inertia),
                    free_moment=rs(inputs.free_moment), time=rs(inputs.time))
 
 
@@ -576,7 +645,12 @@ def scale_to_mass(inputs: StanceInputs, mass_kg: float = DEFAULT_MASS_KG) -> Sta
         fm = fg = mass_kg / inputs.body_mass_kg
     return replace(inputs, moments=inputs.moments * fm, grf=inputs.grf * fg,
                    free_moment=None if inputs.free_moment is None else inputs.free_moment * fm,
+                   leg_inertia=_scaled_inertia(inputs.leg_inertia, fg, fm),
                    body_mass_kg=float(mass_kg), normalised=False)
+
+
+def _scaled_inertia(a: np.ndarray | None, f_force: float, f_moment: float) -> np.ndarray | None:
+    return None if a is None else np.column_stack([a[:, :3] * f_force, a[:, 3:] * f_moment])
 
 
 def normalise(inputs: StanceInputs) -> StanceInputs:
@@ -586,6 +660,7 @@ def normalise(inputs: StanceInputs) -> StanceInputs:
     m = inputs.body_mass_kg
     return replace(inputs, moments=inputs.moments / m, grf=inputs.grf / (m * GRAVITY),
                    free_moment=None if inputs.free_moment is None else inputs.free_moment / m,
+                   leg_inertia=_scaled_inertia(inputs.leg_inertia, 1.0 / (m * GRAVITY), 1.0 / m),
                    body_mass_kg=None, normalised=True)
 
 

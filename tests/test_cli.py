@@ -61,7 +61,7 @@ def test_usage_and_bad_input_exit_2(tmp_path, capsys, fmus):
         main(["run", "jogging"])
     assert e.value.code == 2
     bad = tmp_path / "bad.csv"
-    good = Path(__file__).parents[1] / "models" / "gait" / "level_walking_stance.csv"
+    good = Path(__file__).parent / "fixtures" / "stair_template_level_walking.csv"  # the 2026-12-13 walking file
     lines = good.read_text().splitlines()
     k = next(i for i, ln in enumerate(lines) if ln.startswith("pct_stance")) + 4
     cells = lines[k].split(",")
@@ -118,7 +118,7 @@ def test_failed_instant_exit_1_and_stop_on_failure(tmp_path, fmus, capsys):
     from dataclasses import replace
     from kneefmu.resources import gait_input_path
     from kneefmu.stance_inputs import load_stance_csv, save_stance_csv
-    inp = load_stance_csv(gait_input_path("level_walking"))
+    inp = load_stance_csv(Path(__file__).parent / "fixtures" / "stair_template_level_walking.csv")
     mom = inp.moments.copy()
     mom[30, 1] = -1500.0
     bad = tmp_path / "huge_hip.csv"

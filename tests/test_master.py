@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+from pathlib import Path
 import numpy as np
 import pytest
 
@@ -22,7 +23,9 @@ def fmus(ms_fmu, knee_fmu, knee_double_fmu):
 
 @pytest.fixture(scope="module")
 def walking():
-    return load_stance_csv(gait_input_path("level_walking"))
+    # the master's mechanics are tested on the walking file of 2026-12-13 (ID moments fitted at a GRF point, the
+    # test double has prescribed rotations only); the shipped file's net moments need the knee's own rotations
+    return load_stance_csv(Path(__file__).parent / "fixtures" / "stair_template_level_walking.csv")
 
 
 def test_ms_state_restore_reproduces_step_and_discard_reason(fmus, walking):
@@ -231,11 +234,11 @@ def test_free_rotations_instant_with_the_real_knee(fmus):
     assert abs(r.ms_outputs["M_mus_knee_flex_r"] - (r.knee_outputs["M_mus_knee_flex_r"] + U[0])) < 1.0 + 0.8
 
 
-def test_unbalanceable_prescribed_rotations_fall_back_to_free_rotations(fmus, walking):
+def test_unbalanceable_prescribed_rotations_fall_back_to_free_rotations(fmus):
     """Prescribed rotations (the source method), walking heel strike: the IK knee ab/adduction is inconsistent with the shipped knee (the muscles cannot make
     the ~40 N·m it would need), so both prescribed attempts fail as infeasible; the free-rotation retry converges
     with the knee's own ab/adduction and rotation, and says so."""
-    inp = resample(walking, [0.0, 5.0])
+    inp = resample(load_stance_csv(gait_input_path("level_walking")), [0.0, 5.0])
     with CoupledMaster(fmus["ms"], fmus["knee"], inp, MasterOptions(free_rotations=False)) as m:
         r = m.run_instant(0)
         assert not m.free_rotations                               # switched back after the attempt

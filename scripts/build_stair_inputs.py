@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from kneefmu.ensemble_inputs import (CAMARGO_2021, LOCOHUB, EnsembleStance, ensemble_stance,  # noqa: E402
+from kneefmu.ensemble_inputs import (EnsembleStance, ensemble_stance,  # noqa: E402
                                      hypothesis_table, load_ensemble)
 from kneefmu.stance_inputs import DEFAULT_MASS_KG, save_stance_csv  # noqa: E402
 

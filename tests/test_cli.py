@@ -61,7 +61,7 @@ def test_usage_and_bad_input_exit_2(tmp_path, capsys, fmus):
         main(["run", "jogging"])
     assert e.value.code == 2
     bad = tmp_path / "bad.csv"
-    good = Path(__file__).parent / "fixtures" / "stair_template_level_walking.csv"  # the 2026-12-13 walking file
+    good = Path(__file__).parent / "fixtures" / "level_walking_2026-12-13.csv"  # the 2026-12-13 walking file
     lines = good.read_text().splitlines()
     k = next(i for i, ln in enumerate(lines) if ln.startswith("pct_stance")) + 4
     cells = lines[k].split(",")
@@ -82,8 +82,9 @@ def test_usage_and_bad_input_exit_2(tmp_path, capsys, fmus):
 def test_run_kill_resume_report(tmp_path, fmus):
     out = tmp_path / "run.h5"
     pct = "20:55:5"                            # 8 instants
-    cmd = [sys.executable, "-m", "kneefmu_orchestrator", "run", "level-walking", "--pct", pct, *fmus,
-           "--out", str(out), "--tolerance", "0.3"]
+    walking = Path(__file__).parent / "fixtures" / "level_walking_2026-12-13.csv"  # the test double: prescribed
+    cmd = [sys.executable, "-m", "kneefmu_orchestrator", "run", "level-walking", "--inputs", str(walking),
+           "--pct", pct, *fmus, "--out", str(out), "--tolerance", "0.3"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     first = proc.stdout.readline()            # the first finished instant ...
     assert first.startswith("instant 1/8"), first + proc.stderr.read()
@@ -100,8 +101,8 @@ def test_run_kill_resume_report(tmp_path, fmus):
     assert res.pct.tolist() == [20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0, 55.0]
     # same answer as a run that was not interrupted (within the convergence tolerances)
     ref = tmp_path / "ref.h5"
-    assert main(["run", "level-walking", "--pct", pct, *fmus, "--out", str(ref), "--tolerance", "0.3",
-                 "--quiet"]) == 0
+    assert main(["run", "level-walking", "--inputs", str(walking), "--pct", pct, *fmus, "--out", str(ref),
+                 "--tolerance", "0.3", "--quiet"]) == 0
     a, b = load_results(out), load_results(ref)
     for m in ("vasmed_r", "gasmed_r", "semimem_r"):
         np.testing.assert_allclose(a.series(f"F_{m}"), b.series(f"F_{m}"), atol=3.0)
@@ -116,9 +117,8 @@ def test_run_kill_resume_report(tmp_path, fmus):
 def test_failed_instant_exit_1_and_stop_on_failure(tmp_path, fmus, capsys):
     # a hip adduction moment far beyond the hip muscles at 30 %: infeasible MS solve -> failed with its reason
     from dataclasses import replace
-    from kneefmu.resources import gait_input_path
     from kneefmu.stance_inputs import load_stance_csv, save_stance_csv
-    inp = load_stance_csv(Path(__file__).parent / "fixtures" / "stair_template_level_walking.csv")
+    inp = load_stance_csv(Path(__file__).parent / "fixtures" / "level_walking_2026-12-13.csv")
     mom = inp.moments.copy()
     mom[30, 1] = -1500.0
     bad = tmp_path / "huge_hip.csv"
@@ -138,4 +138,5 @@ def test_failed_instant_exit_1_and_stop_on_failure(tmp_path, fmus, capsys):
 def test_inputs_show(capsys):
     assert main(["inputs", "show", "stair-ascent"]) == 0
     out = capsys.readouterr().out
-    assert "knee_flex_r_moment" in out and "sourced keypoint" in out
+    assert "knee_flex_r_moment" in out and "MEASURED ENSEMBLE" in out
+    assert "measured" in out and "model" in out and "unspecified" in out

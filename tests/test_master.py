@@ -25,7 +25,7 @@ def fmus(ms_fmu, knee_fmu, knee_double_fmu):
 def walking():
     # the master's mechanics are tested on the walking file of 2026-12-13 (ID moments fitted at a GRF point, the
     # test double has prescribed rotations only); the shipped file's net moments need the knee's own rotations
-    return load_stance_csv(Path(__file__).parent / "fixtures" / "stair_template_level_walking.csv")
+    return load_stance_csv(Path(__file__).parent / "fixtures" / "level_walking_2026-12-13.csv")
 
 
 def test_ms_state_restore_reproduces_step_and_discard_reason(fmus, walking):

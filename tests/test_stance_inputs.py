@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from kneefmu.errors import InputError
-from kneefmu.stance_inputs import (ANGLES, GRF, LEG_INERTIA, MOMENTS, Keypoint, StanceInputs, from_opensim,
+from kneefmu.stance_inputs import (ANGLES, LEG_INERTIA, MOMENTS, Keypoint, StanceInputs, from_opensim,
                                    load_stance_csv, normalise, reconstruct_curve, resample, save_stance_csv,
                                    scale_to_mass)
 
@@ -167,70 +167,7 @@ def test_missing_required_column(level, tmp_path):
     assert exc.value.column == "knee_flex_r_moment_Nm" and exc.value.source == str(p)
 
 
-# --- stair ascent reconstruction ------------------------------------------------------------------------
-def test_stair_passes_through_every_keypoint(stair):
-    assert stair.body_mass_kg == 61.9 and stair.time is None
-    assert "RECONSTRUCTED" in stair.source
-    assert len(stair.keypoints) >= 4
-    for k in stair.keypoints:
-        curve = stair.display(k.column)
-        i = int(np.argmin(np.abs(stair.pct - k.pct)))
-        assert stair.pct[i] == pytest.approx(k.pct, abs=0.5)
-        v = np.interp(k.pct, stair.pct, curve)
-        assert abs(v - k.value) <= 0.01 * abs(k.value), (k.column, v, k.value)
-        if k.kind == "max":
-            assert curve.max() <= k.value + 0.01 * abs(k.value), k.column
-        if k.kind == "min":
-            assert curve.min() >= k.value - 0.01 * abs(k.value), k.column
-        assert stair.provenance[k.column].kind == "sourced keypoint"
-        assert k.citation
-
-
-@pytest.fixture(scope="module")
-def stair_template() -> StanceInputs:
-    """The level-walking file the shipped stair reconstruction was built from (the walking moments of the source
-    project's ID, before the walking input's moments became our net joint moments); the reconstruction is to be
-    replaced by the measured stair ensemble (Camargo 2021)."""
-    return load_stance_csv(Path(__file__).parent / "fixtures" / "stair_template_level_walking.csv")
-
-
-def test_stair_sign_and_provenance(stair, stair_template):
-    level = stair_template
-    k = next(k for k in stair.keypoints if k.column == "knee_flex_r_moment")
-    assert k.value == pytest.approx(-0.92 * 61.9)        # external flexion = internal extensor (negative)
-    assert stair.display("knee_flex_r")[:25].min() > 45.0   # early stance knee flexion much larger than walking
-    for q in stair.quantities():
-        p = stair.provenance[q]
-        assert p.kind in ("sourced keypoint", "template", "model")
-        assert (p.kind == "model") == (q in ("knee_add_r", "knee_rot_r")), q
-        if p.kind == "model":
-            # the knee model's loaded equilibrium at the stair flexion and loads (not the walking curve of another
-            # flexion range), within physiological ranges
-            assert "loaded equilibrium" in p.detail
-            assert np.all(np.abs(stair.display(q)) < (6.0 if q == "knee_add_r" else 15.0))
-        elif p.kind == "template":
-            assert "template (level walking" in p.detail
-            ref = level.column(q) * (61.9 / 62.2 if q in MOMENTS + GRF else 1.0)
-            np.testing.assert_allclose(stair.column(q), ref, rtol=1e-9, atol=1e-9, err_msg=q)
-
-
-def test_stair_is_smooth(stair, stair_template):
-    level = stair_template
-    for q in stair.quantities():
-        s = stair.display(q)
-        if q in ("knee_add_r", "knee_rot_r"):  # the knee model's loaded equilibrium, not a correction of the template
-            assert np.abs(np.diff(s, 2)).max() < 0.1 * np.ptp(s), q  # follows the smooth flexion curve
-            continue
-        t = level.display(q) * (61.9 / 62.2 if q in MOMENTS + GRF else 1.0)
-        d = s - t                                        # the correction added to the template
-        if np.abs(d).max() < 1e-6 * (1 + np.abs(t).max()):
-            continue
-        # C1 correction: second differences stay far below its size (no corners or jumps)
-        assert np.abs(np.diff(d, 2)).max() < 0.05 * np.abs(d).max(), q
-        assert np.abs(np.diff(d)).max() < 0.1 * np.abs(d).max(), q
-        assert np.abs(np.diff(s, 2)).max() <= 1.5 * np.abs(np.diff(t, 2)).max() + 1.0, q
-
-
+# --- curve reconstruction from keypoints (a library tool for literature inputs) -------------------------------
 def _gauss(p, mu, w=12.0, a=1.0):
     return a * np.exp(-0.5 * ((p - mu) / w) ** 2)
 
@@ -269,19 +206,3 @@ def test_reconstruct_rejects_crossed_timings():
     with pytest.raises(InputError, match="order"):
         reconstruct_curve(pct, tpl, [Keypoint("x", "max", 1.0, 80.0), Keypoint("x", "min", -1.0, 20.0)],
                           mode="scale")
-
-
-@pytest.mark.slow
-def test_shipped_stair_rotations_are_the_loaded_equilibrium(stair):
-    """Rebuild step of scripts/build_gait_inputs.py: the free-rotation coupled run from the shipped stair
-    rotations lands on them again (they are the knee model's loaded equilibrium, within the spline's reach)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("build_gait_inputs", ROOT / "scripts" / "build_gait_inputs.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    add, rot, converged = mod.loaded_rotations(stair, pct_step=10.0)
-    assert len(converged) >= 9
-    at = np.isin(stair.pct, converged)
-    np.testing.assert_allclose(np.degrees(add[at]), stair.display("knee_add_r")[at], atol=1.0)
-    np.testing.assert_allclose(np.degrees(rot[at]), stair.display("knee_rot_r")[at], atol=3.0)

@@ -40,10 +40,9 @@ def check_every_instant(inp, res):
 def test_stair_ascent_main_job_converges_at_every_instant(ms_fmu, knee_fmu):
     inp, res = run_stance(ms_fmu, knee_fmu, "stair_ascent")
     check_every_instant(inp, res)
-    # default: the knee's own ab/adduction and rotation; where that solve fails (stair 85-90 % on the reconstructed
-    # input: a flat valley of the add/rot moments) the prescribed-rotation retry converges, and says so
-    check_free_rotations([r for r in res if "free-rotations" in r.strategy])
-    assert len([r for r in res if "free-rotations" in r.strategy]) >= 17
+    # default: the knee's own ab/adduction and rotation at every instant of the measured stair ascent, no retry
+    assert [r.pct for r in res if r.retried] == []
+    check_free_rotations(res)
 
 
 def check_free_rotations(res):

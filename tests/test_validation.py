@@ -26,8 +26,9 @@ PCT = np.arange(0.0, 100.1, 5.0)
 # --------------------------------------------------------------------------------------------------------------
 # shipped references
 # --------------------------------------------------------------------------------------------------------------
-@pytest.mark.skipif(not SHARED_STO.is_file(), reason="shared/data (source of the COMAK extract) not present")
 def test_comak_extract_equals_sums_of_source_columns():
+    # shared/ lies beside the checkout on every machine of this project (and in CI): its absence is a failure
+    assert SHARED_STO.is_file(), f"{SHARED_STO}: the COMAK source file (shared/data beside the checkout) is missing"
     lines = SHARED_STO.read_text().splitlines()
     k = lines.index("endheader")
     names = lines[k + 1].split("\t")

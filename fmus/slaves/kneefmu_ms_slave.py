@@ -24,7 +24,6 @@ balanced and their shortfall in the log and in ``last_error``. Sign conventions:
 
 from __future__ import annotations
 
-import numpy as np
 
 from kneefmu.errors import ConvergenceError, InputError, ModelError
 from kneefmu.ms_model import DOFS, POSE_COORDS, MusculoskeletalModel, load_muscle_table

@@ -20,7 +20,9 @@ force (BW) and the centre of pressure (m). What :func:`ensemble_stance` makes of
   The pelvis sagittal angle (positive = the model's ``pelvis_tilt`` sense, a counter-clockwise rotation about ground
   z seen from the right = posterior tilt; thigh = pelvis + hip in both) is held at its stance mean by default: its
   9 deg swing within stance makes the thigh orientation inconsistent with the ensemble's own hip and knee moments
-  (see :func:`hypothesis_table`). Hip ab/adduction and rotation, pelvis list and rotation: 0 (the model's neutral;
+  (see :func:`hypothesis_table`). Caveat: the same subjects' level walking reproduces its own knee moment without
+  the knee offset, so this correction is stair-specific and its cause is not established (docs/inputs.md).
+  Hip ab/adduction and rotation, pelvis list and rotation: 0 (the model's neutral;
   no frontal or transverse data). Knee ab/adduction and rotation: ``knee_rotations`` (e.g. the model's passive path;
   None = 0), not data.
 * **GRF and COP** (:class:`CopFrame`): the source COP is on the lab axes relative to the lateral ankle marker, not
@@ -35,9 +37,9 @@ force (BW) and the centre of pressure (m). What :func:`ensemble_stance` makes of
   (the toes_r origin 2 cm plantar, put at the ground origin: the step's tread is y = 0), the pelvis follows from the
   angles (stair ascent is a forefoot-first contact, and the heel rises about that point).
 * **Net joint moments**: :class:`kneefmu.inverse_dynamics.LegInverseDynamics` on the model (quasi-static by
-  default: the inertial terms of this reconstructed chain change the knee moments by at most ~3 N·m and do not bring
-  the hip closer to the source's dynamic ID; ``dynamic=True`` to include them). The ensemble's own moments are
-  the check (:attr:`EnsembleStance.agreement`), never an input.
+  default: the inertial terms of this reconstructed chain change the knee moments by at most ~3.5 N·m and do not
+  improve the agreement with the source's dynamic ID; ``dynamic=True`` to include them). The ensemble's own moments
+  are the check (:attr:`EnsembleStance.agreement`), never an input.
 
 All moments and forces are scaled to ``mass_kg`` (N·m/kg · m, BW · m·g). SDs: :attr:`EnsembleStance.sd` has the same
 columns as the inputs and holds the between-subject SD of every measured signal used (0 where a column is neutral or
@@ -78,7 +80,8 @@ STANDING_KNEE_DEG = 6.695557699036261
 SIG = {
     "hip_flex_r": "hip_flexion_angle_ipsi_rad", "knee_flex_r": "knee_flexion_angle_ipsi_rad",
     "ankle_flex_r": "ankle_dorsiflexion_angle_ipsi_rad", "pelvis_tilt": "pelvis_sagittal_angle_rad",
-    "grf_anterior": "grf_anterior_ipsi_BW", "grf_vertical": "grf_vertical_ipsi_BW", "grf_lateral": "grf_lateral_ipsi_BW",
+    "grf_anterior": "grf_anterior_ipsi_BW", "grf_vertical": "grf_vertical_ipsi_BW",
+    "grf_lateral": "grf_lateral_ipsi_BW",
     "cop_anterior": "cop_anterior_ipsi_m", "cop_vertical": "cop_vertical_ipsi_m", "cop_lateral": "cop_lateral_ipsi_m",
     "hip_flex_r_moment": "hip_flexion_moment_ipsi_Nm_kg", "knee_flex_r_moment": "knee_flexion_moment_ipsi_Nm_kg",
     "ankle_flex_r_moment": "ankle_dorsiflexion_moment_ipsi_Nm_kg",
@@ -208,7 +211,8 @@ class CopFrame:
 
     def __post_init__(self):
         if self.reference not in REFERENCE_POINTS:
-            raise InputError(f"COP reference {self.reference!r}", column="reference", allowed=", ".join(REFERENCE_POINTS))
+            raise InputError(f"COP reference {self.reference!r}", column="reference",
+                             allowed=", ".join(REFERENCE_POINTS))
         if self.cop_anterior_sign not in (1, -1) or self.force_anterior_sign not in (1, -1):
             raise InputError("signs must be +1 or -1", column="sign")
 
@@ -344,7 +348,7 @@ def ensemble_stance(ens: Ensemble, *, mass_kg: float = DEFAULT_MASS_KG, n_points
     motion = _FootFixedMotion(fns, sk, foot_body, foot_point)
     qs = [motion(float(ti)) for ti in t]
 
-    # --- GRF and COP ---------------------------------------------------------------------------------------------------
+    # --- GRF and COP ------------------------------------------------------------------------------------------------
     W = mass_kg * GRAVITY
     lat = -1.0 if cop_frame.lateral_is_medial else 1.0
     grf = np.column_stack([cop_frame.force_anterior_sign * mean_at("grf_anterior"), mean_at("grf_vertical"),
@@ -397,7 +401,7 @@ def ensemble_stance(ens: Ensemble, *, mass_kg: float = DEFAULT_MASS_KG, n_points
                           cop=cop, pelvis=pelvis, pelvis_translations=pelvis_t, leg_inertia=leg_inertia, time=t,
                           provenance=prov, source=_source(ens, end, T), notes=tuple(_notes(cop_frame, kinematics)))
 
-    # --- the SDs --------------------------------------------------------------------------------------------------------
+    # --- the SDs ----------------------------------------------------------------------------------------------------
     sd_angles = np.zeros_like(angles)
     for c in SAGITTAL:
         sd_angles[:, ANGLES.index(c)] = sd_at(c)
@@ -417,12 +421,15 @@ def ensemble_stance(ens: Ensemble, *, mass_kg: float = DEFAULT_MASS_KG, n_points
 
     # --- figures for the report ---------------------------------------------------------------------------------------
     cop_calcn = np.array([X["calcn_r"].inverse().apply(c) for X, c in zip(poses, cop)])
+    calcn = np.array([X["calcn_r"].p for X in poses])
     kam = loads.moment("knee_add_r") / mass_kg
     info.update(stance_end_phase=end, stride_s=T, stance_s=t_stance, cop_reliable_pct=(float(pct[i0]), float(pct[i1])),
                 cop_held_rows=held, pelvis_tilt_mean_rad=pelvis_mean,
-                pelvis_rise_m=float(np.ptp(pelvis_t[:, 1])), pelvis_progression_m=float(pelvis_t[-1, 0] - pelvis_t[0, 0]),
-                cop_calcn=cop_calcn, cop_to_calcn_m=float(np.max(np.linalg.norm(cop - np.array([X["calcn_r"].p for X in poses]), axis=1))),
-                knee_external_adduction_peak_Nm_per_kg=float(-kam.min()), knee_external_adduction_peak_pct=float(pct[int(np.argmin(kam))]),
+                pelvis_rise_m=float(np.ptp(pelvis_t[:, 1])),
+                pelvis_progression_m=float(pelvis_t[-1, 0] - pelvis_t[0, 0]), cop_calcn=cop_calcn,
+                cop_to_calcn_m=float(np.max(np.linalg.norm(cop - calcn, axis=1))),
+                knee_external_adduction_peak_Nm_per_kg=float(-kam.min()),
+                knee_external_adduction_peak_pct=float(pct[int(np.argmin(kam))]),
                 cop_frame=cop_frame, kinematics=kinematics, dynamic=dynamic)
     return EnsembleStance(inputs, sd, ref, agreement, info)
 
@@ -508,7 +515,8 @@ def _provenance(end, T, kin: KinematicsConvention, cf: CopFrame, dynamic, pelvis
     pr["grf_r_vy"] = Provenance("measured", f"{g}, vertical")
     pr["grf_r_vz"] = Provenance("measured", f"{g}, lateral signal of the source (lab +x) read as "
                                 f"{'medial (-z)' if cf.lateral_is_medial else 'lateral (+z)'}: treat with suspicion")
-    ref = "ankle joint centre (talus_r origin)" if cf.reference == "ankle_joint_centre" else "lateral malleolus marker R.Ankle"
+    ref = ("ankle joint centre (talus_r origin)" if cf.reference == "ankle_joint_centre"
+           else "lateral malleolus marker R.Ankle")
     held = (f"; held fixed in the foot (calcn_r) outside {r0:g}-{r1:g} % stance, where more than {p:g} of the "
             "subjects are expected below the source's 0.2 BW COP threshold")
     pr["cop_r_px"] = Provenance("measured", f"{camargo}: COP anterior relative to the lateral ankle marker (lab axes), "

@@ -698,7 +698,7 @@ def reconstruct_curve(pct: np.ndarray, template: np.ndarray, keypoints: Sequence
         raise InputError(f"mode '{mode}'", column="mode", allowed="scale, offset")
     pct = np.asarray(pct, float)
     tpl = CubicSpline(pct, np.asarray(template, float))
-    anchors, rejected, used = [], [], []
+    anchors, rejected = [], []
     peak_pairs = []                     # (keypoint, template peak value) for the amplitude fit
 
     def lobe_ok(kind, v):

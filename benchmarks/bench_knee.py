@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from kneefmu.external_loads import grf_application_point
+from kneefmu.external_loads import LegLoadInputs, place_leg_loads
 from kneefmu.kinematics import Skeleton
 from kneefmu.knee_model import KneeLoads, KneeModel
 from kneefmu.knee_solver import solve_knee
@@ -38,8 +38,9 @@ def main():
     prev = None
     for i, f in enumerate(flex):
         pose = {"knee_flex_r": float(f), "hip_flex_r": 0.2}
-        app = grf_application_point(sk, pose, [20.0, 600.0, 15.0], [30.0, -20.0, 2.0])
-        loads = KneeLoads(dict(MUSCLES), app.grf, app.point_calcn, app.free_moment, 29.78, 7.98)
+        app = place_leg_loads(sk, pose, LegLoadInputs(np.array([20.0, 600.0, 15.0]),
+                                                      knee_moments=np.array([30.0, -20.0, 2.0]), grf_point="fitted"))
+        loads = KneeLoads(dict(MUSCLES), app.grf, app.point_calcn, app.free_moment, app.point_forces)
         if i < 3:
             s = solve_knee(km, pose, loads)
             cold.append(s.solve_time)
@@ -54,7 +55,7 @@ def main():
         prev = s
         for _ in range(3):
             mf = {k: v * float(rng.uniform(0.8, 1.2)) for k, v in MUSCLES.items()}
-            l2 = KneeLoads(mf, app.grf, app.point_calcn, app.free_moment, 29.78, 7.98)
+            l2 = KneeLoads(mf, app.grf, app.point_calcn, app.free_moment, app.point_forces)
             s2 = solve_knee(km, pose, l2, initial=s)
             resolve.append(s2.solve_time)
             it_r.append(s2.iterations)

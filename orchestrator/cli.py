@@ -262,20 +262,34 @@ def cmd_report(args) -> int:
                              allowed="comma list of % stance values, e.g. 25,50") from None
         if not pressure_at or any(not (0.0 <= v <= 100.0) for v in pressure_at):
             raise InputError(f"'{args.pressure_at}'", column="--pressure-at", allowed="% stance values in 0..100")
+    cfiles, ctext = compare_first(args, out, validation=False)
     files, table = make_report(args.results, out, pressure_at=pressure_at)
     print(table)
-    for f in files:
+    if args.compare:
+        print(ctext)
+    for f in files + cfiles:
         print(f"wrote {f}")
     return 0
+
+
+def compare_first(args, out: Path, validation: bool) -> tuple[list[Path], str]:
+    """``--compare OTHER.h5``: check the two runs (InputError, exit 2, before anything else is written) and write
+    the comparison (:mod:`kneefmu_orchestrator.compare`); nothing without ``--compare``."""
+    if not args.compare:
+        return [], ""
+    from .compare import make_compare
+
+    return make_compare(args.results, args.compare, out, validation=validation)
 
 
 def cmd_validate(args) -> int:
     from .validation import make_validation
 
     out = Path(args.out) if args.out else report_dir_of(Path(args.results))
+    cfiles, ctext = compare_first(args, out, validation=True)
     files, table = make_validation(args.results, out)
-    print(table)
-    for f in files:
+    print(ctext if args.compare else table)   # with --compare: both runs' tables side by side
+    for f in files + cfiles:
         print(f"wrote {f}")
     return 0
 
@@ -430,6 +444,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--pressure-at", metavar="PCT,...", help="%% stance of the pressure-map figures, e.g. 25,50 "
                      "(nearest converged instant with maps; default: peak TF and peak PF force instants + 25/50/75 "
                      "%% when present)")
+    rep.add_argument("--compare", metavar="OTHER.h5", help="a second run of the same activity and inputs (e.g. "
+                     "--prescribed-rotations vs the default): compare_*.png and compare.csv, both runs side by side")
     rep.set_defaults(func=cmd_report)
 
     val = sub.add_parser("validate", help="compare a run with in-vivo knee loads and COMAK (table + figures)",
@@ -438,6 +454,8 @@ def build_parser() -> argparse.ArgumentParser:
                                      "table, writes validation.csv and validation_*.png.")
     val.add_argument("results", help="results .h5 file")
     val.add_argument("--out", metavar="DIR", help="output folder (default <results>_report/)")
+    val.add_argument("--compare", metavar="OTHER.h5", help="a second run of the same activity and inputs: both "
+                     "runs' validation tables side by side (validation_compare.csv), compare_*.png, compare.csv")
     val.set_defaults(func=cmd_validate)
 
     ex = sub.add_parser("export", help="time series of every output as CSV or OpenSim .sto; --vtk: pressure maps for ParaView")

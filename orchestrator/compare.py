@@ -60,7 +60,7 @@ ROTATIONS = {"knee ab/adduction": ("q_knee_add_r_eq", "knee_add_r"),
 COLUMNS = ("quantity", "unit", "output_a", "peak_a", "at_pct_a", "output_b", "peak_b", "at_pct_b", "ratio_b_a",
            "difference_b_a", "note")
 _INPUT_COLUMNS = {"angles": ANGLES, "moments": MOMENTS, "grf": GRF, "cop": COP, "knee_translations": KNEE_TRANSLATIONS}
-_STYLE = {"A": dict(color="tab:blue", ls="-", marker="o"), "B": dict(color="tab:orange", ls="--", marker="s")}
+_STYLE = {"A": {"color": "tab:blue", "ls": "-", "marker": "o"}, "B": {"color": "tab:orange", "ls": "--", "marker": "s"}}
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -338,14 +338,15 @@ def compare_rows(a: Results, b: Results, ca: dict[str, Curve] | None = None, cb:
     return rows
 
 
-def write_rows(rows: list[dict], path: Path, columns=COLUMNS, labels: tuple[RunLabel, RunLabel] | None = None
-               ) -> Path:
-    """CSV of ``rows``; with ``labels`` two leading rows ``run A`` / ``run B`` whose ``note`` is the label."""
+def write_rows(rows: list[dict], path: Path, columns=COLUMNS, labels: tuple[RunLabel, RunLabel] | None = None,
+               label_column: str = "note") -> Path:
+    """CSV of ``rows``; with ``labels`` two leading rows, ``quantity`` = ``run A`` / ``run B``, the label in
+    ``label_column``."""
     with Path(path).open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=columns, lineterminator="\n")
         w.writeheader()
         for lab in labels or ():
-            w.writerow({"quantity": f"run {lab.run}", "note": lab.text})
+            w.writerow({"quantity": f"run {lab.run}", label_column: lab.text})
         w.writerows(rows)
     return Path(path)
 
@@ -379,12 +380,15 @@ def validation_side_by_side(a: Results, b: Results) -> list[dict]:
     refs = load_in_vivo_references()
     comak = load_comak_reference() if mca.activity == "level_walking" else None
     ra, rb = validation_rows(mca, comak, refs), validation_rows(mcb, comak, refs)
-    key = lambda r: (r["quantity"], r["reference"])  # noqa: E731
+    def key(r: dict) -> tuple[str, str]:
+        return r["quantity"], r["reference"]
+
+    keys_a = {key(r) for r in ra}
     by_b = {key(r): r for r in rb}
     out = []
-    for r in ra + [r for r in rb if key(r) not in {key(x) for x in ra}]:
+    for r, in_a in [(r, True) for r in ra] + [(r, False) for r in rb if key(r) not in keys_a]:
         row = {c: r[c] for c in VALIDATION_SHARED}
-        for run, src in (("a", r if r in ra else None), ("b", by_b.get(key(r)))):
+        for run, src in (("a", r if in_a else None), ("b", by_b.get(key(r)))):
             for c in VALIDATION_PER_RUN:
                 row[f"{c}_{run}"] = src[c] if src else ""
         out.append(row)
@@ -414,8 +418,7 @@ def validation_text(rows: list[dict], labels: tuple[RunLabel, RunLabel]) -> str:
 # --------------------------------------------------------------------------------------------------------------
 def _panel(ax, runs, q: str, ylabel: str) -> None:
     """Both runs' curve of ``q`` on ``ax``; instants in the other mode ringed."""
-    ringed = False
-    for res, lab, curves, modes in runs:
+    for res, lab, curves in runs:
         c = curves.get(q)
         if c is None:
             continue
@@ -425,10 +428,8 @@ def _panel(ax, runs, q: str, ylabel: str) -> None:
             k = np.array([any(abs(p - x) < 1e-9 for x in lab.other_mode_pct) for p in res.pct])
             ax.plot(res.pct[k], c.values[k], "o", ms=10, mfc="none", mec=st["color"], mew=1.2,
                     label=f"{lab.run}: {lab.other_mode} (retry)")
-            ringed = True
     ax.set(xlabel="% stance", ylabel=ylabel, xlim=(0, 100))
     ax.grid(alpha=0.3)
-    del ringed
 
 
 def _suptitle(fig, what: str, activity: str, labels, gaps: list[str]) -> None:
@@ -452,12 +453,13 @@ def _figure(runs, quantities: list[str], titles: dict[str, str], what: str, ylab
     from .report import _save
 
     fig, axes = _grid(len(quantities), ncol)
-    for ax, q in zip(axes, quantities):
+    for k, (ax, q) in enumerate(zip(axes, quantities)):
         _panel(ax, runs, q, ylabel)
         if extra is not None:
             extra(ax, q)
         ax.set_title(titles.get(q, q), fontsize=9)
-        ax.legend(fontsize=6.5, framealpha=0.7)
+        if k == 0 or extra is not None:   # one legend (the runs are the same in every panel)
+            ax.legend(fontsize=6.5, framealpha=0.7)
     for ax in axes[len(quantities):]:
         ax.axis("off")
     if not quantities:
@@ -499,10 +501,13 @@ def make_compare(results_a: str | Path, results_b: str | Path, out_dir: str | Pa
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ca, cb = run_curves(a), run_curves(b)
-    runs = [(a, labels[0], ca, None), (b, labels[1], cb, None)]
+    runs = [(a, labels[0], ca), (b, labels[1], cb)]
     gaps = gap_notes(a, "A") + gap_notes(b, "B")
     activity = str(a.attrs.get("activity", ""))
-    both = lambda qs: [q for q in qs if q in ca or q in cb]  # noqa: E731
+
+    def both(qs) -> list[str]:
+        return [q for q in qs if q in ca or q in cb]
+
     files = [_figure(runs, both(LOADS), _load_titles(ca, cb, labels), "Knee loads", "force (BW)", activity,
                      labels, gaps, out / "compare_loads.png")]
     files.append(_figure(runs, both(MUSCLE_GROUPS), {}, "Muscle groups", "force (BW)", activity, labels, gaps,
@@ -515,7 +520,7 @@ def make_compare(results_a: str | Path, results_b: str | Path, out_dir: str | Pa
     def inputs_line(ax, q):
         ref = next((c.reference for c in (ca.get(q), cb.get(q)) if c is not None and c.reference is not None), None)
         if ref is not None:
-            ax.plot(a.pct, ref, ":", color="0.4", lw=1.2, label=f"inputs ({ROTATIONS[q][1]}, measured)")
+            ax.plot(a.pct, ref, ":", color="0.4", lw=1.2, label=f"inputs ({ROTATIONS[q][1]}: the prescribed angle)")
 
     rot_titles = {q: f"{q} used ({ROTATIONS[q][0]})" for q in ROTATIONS}
     files.append(_figure(runs, both(ROTATIONS), rot_titles, "Knee ab/adduction and rotation used", "angle (deg)",
@@ -528,6 +533,7 @@ def make_compare(results_a: str | Path, results_b: str | Path, out_dir: str | Pa
         text.append(f"note: both runs' main mode is {labels[0].mode}")
     text += [f"left out: {g}" for g in gaps]
     if vrows is not None:
-        files.append(write_rows(vrows, out / "validation_compare.csv", VALIDATION_COLUMNS, labels=labels))
+        files.append(write_rows(vrows, out / "validation_compare.csv", VALIDATION_COLUMNS, labels=labels,
+                                label_column="reference"))
         text.append(validation_text(vrows, labels))
     return files, "\n".join(text)

@@ -18,9 +18,8 @@ instants are left out):
 * ligaments (knee outputs ``lig_<group>``): ACL, PCL, MCL (MCLs + MCLd + MCLp), LCL.
 
 Peaks: the largest sample in a window (no interpolation: the timing resolution is the run's instant spacing,
-and COMAK's 0.01 s rows, 1.47 % stance). **First peak** (walking) = the first local maximum of the total tibial
-load whose instant lies in 0–50 % stance (a sample not smaller than the one before and larger than the one
-after); when there is none the 0–50 % maximum is used and the note says so. A peak on the first or last sample
+and COMAK's 0.01 s rows, 1.47 % stance). **First peak** (walking) = the maximum of the total tibial load over
+0–50 % stance, the loading-response peak (an earlier local maximum, a heel-strike transient, is noted). A peak on the first or last sample
 of its window is flagged "at window edge" (the true peak may lie outside the sampled range).
 
 Goals (issue 9): walking total tibial load stance peak 2.2–3.2 BW; walking medial share at the first peak 55–75
@@ -276,12 +275,12 @@ def validation_rows(mc: ModelCurves, comak: ComakReference | None = None,
         if r:
             rows.append(_row(act, "total tibial load, stance peak", "BW", out_t, peak,
                              f"review table treadmill walking (sd {r.sd:g})", r.value))
-        first = first_local_maximum(pct, tot, FIRST_PEAK_WINDOW)
-        fnotes = [f"first peak = {first.kind} of the total tibial load in 0-50 % stance"] if first else \
-            ["no finite total tibial load in 0-50 % stance"]
-        wmax = find_peak(pct, tot, FIRST_PEAK_WINDOW)
-        if first is not None and wmax is not None and wmax.index != first.index:
-            fnotes.append(f"the 0-50 % maximum is {wmax.value:.3f} BW at {wmax.pct:g} %")
+        first = find_peak(pct, tot, FIRST_PEAK_WINDOW)  # the loading-response peak of the double hump
+        fnotes = ["first peak = maximum of the total tibial load in 0-50 % stance (the loading-response peak)"] \
+            if first else ["no finite total tibial load in 0-50 % stance"]
+        early = first_local_maximum(pct, tot, FIRST_PEAK_WINDOW)
+        if first is not None and early is not None and early.index < first.index:
+            fnotes.append(f"an earlier local maximum (heel-strike transient) is {early.value:.3f} BW at {early.pct:g} %")
         gc_t = _ref(refs, "grand_challenge_patient5_first_peak_total")
         rows.append(_row(act, "total tibial load, first peak", "BW", out_t, first,
                          _ref_label(gc_t, "Grand Challenge patient 5 medial+lateral") if gc_t else "",

@@ -205,7 +205,7 @@ def test_cli_validate_writes_table_and_figures(tmp_path, capsys):
     out = tmp_path / "val"
     assert main(["validate", str(res), "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "cartilage-only TF contact" in text and "goals met:" in text and "first local maximum" in text
+    assert "cartilage-only TF contact" in text and "goals met:" in text and "first peak = maximum of the total tibial load in 0-50 %" in text
     for name in ("validation.csv", "validation_tibial_load.png", "validation_muscles.png",
                  "validation_ligaments.png"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name

@@ -259,18 +259,23 @@ def validation_rows(mc: ModelCurves, comak: ComakReference | None = None,
     def share_at(i: int) -> float:
         return 100.0 * med[i] / (med[i] + lat[i]) if (med[i] + lat[i]) > 0 else float("nan")
 
-    if act == "level_walking":
-        lo, hi = WALK_TIBIAL_PEAK_BW
-        k = _ref(refs, "kutzner2010_walking_mean_peak")
+    def stance_peak_rows(goal: tuple[float, float], kutzner_id: str, review_id: str, review_label: str) -> None:
+        """The stance peak of the total tibial load against the Kutzner mean peak (with the goal) and a review range."""
+        lo, hi = goal
+        k = _ref(refs, kutzner_id)
         rows.append(_row(act, "total tibial load, stance peak", "BW", out_t, peak,
                          _ref_label(k, "Kutzner 2010 mean peak (5 TKA)") if k else "",
                          k.value if k else float("nan"), goal=f"{lo:g}-{hi:g} BW (issue 9)",
                          meets=within(peak.value if peak else float("nan"), lo, hi), notes=cart + _edge("peak", peak)))
-        r = _ref(refs, "review_walking_peak_range")
+        r = _ref(refs, review_id)
         if r:
-            rows.append(_row(act, "total tibial load, stance peak", "BW", out_t, peak, "review table walking range",
+            rows.append(_row(act, "total tibial load, stance peak", "BW", out_t, peak, review_label,
                              ref_low=r.low, ref_high=r.high,
                              notes=[f"inside the range: {within(peak.value if peak else np.nan, r.low, r.high)}"]))
+
+    if act == "level_walking":
+        stance_peak_rows(WALK_TIBIAL_PEAK_BW, "kutzner2010_walking_mean_peak", "review_walking_peak_range",
+                         "review table walking range")
         r = _ref(refs, "review_treadmill_walking_peak")
         if r:
             rows.append(_row(act, "total tibial load, stance peak", "BW", out_t, peak,
@@ -302,17 +307,8 @@ def validation_rows(mc: ModelCurves, comak: ComakReference | None = None,
                          meets=within(share, lo, hi), value=share, digits=1,
                          notes=(["in-vivo ranges: " + "; ".join(others)] if others else []) + cart))
     else:
-        lo, hi = STAIR_TIBIAL_PEAK_BW
-        k = _ref(refs, "kutzner2010_stair_ascent_mean_peak")
-        rows.append(_row(act, "total tibial load, stance peak", "BW", out_t, peak,
-                         _ref_label(k, "Kutzner 2010 mean peak (5 TKA)") if k else "",
-                         k.value if k else float("nan"), goal=f"{lo:g}-{hi:g} BW (issue 9)",
-                         meets=within(peak.value if peak else float("nan"), lo, hi), notes=cart + _edge("peak", peak)))
-        r = _ref(refs, "review_stair_ascent_peak_range")
-        if r:
-            rows.append(_row(act, "total tibial load, stance peak", "BW", out_t, peak,
-                             "review table stair ascent range", ref_low=r.low, ref_high=r.high,
-                             notes=[f"inside the range: {within(peak.value if peak else np.nan, r.low, r.high)}"]))
+        stance_peak_rows(STAIR_TIBIAL_PEAK_BW, "kutzner2010_stair_ascent_mean_peak", "review_stair_ascent_peak_range",
+                         "review table stair ascent range")
         share = share_at(peak.index) if peak else float("nan")
         rows.append(_row(act, "medial share at the stance peak of the total load", "%",
                          f"{out_m} / ({out_m} + {out_l})", peak, goal="medial-dominant: > 50 % (issue 9)",

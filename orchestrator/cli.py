@@ -158,6 +158,9 @@ def cmd_run(args) -> int:
         with CoupledMaster(fmus[MS_FMU_NAME], fmus[KNEE_FMU_NAME], run_inputs, options, first_index=todo[0],
                            progress=prog.iteration) as master:
             if rf is None:
+                # what the run resolved from the defaults (None = "as the FMUs and inputs allow")
+                opt_record["resolved"] = {"free_rotations": master.main_free_rotations,
+                                          "grf_point": master.grf_point}
                 rf = ResultsFile.create(out, inputs=run_inputs, activity=args.activity, input_file=src.resolve(),
                                         options=opt_record, muscles=master.muscles,
                                         knee_muscles=master.knee_muscles)
@@ -414,8 +417,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "own equilibrium (flexion prescribed, the MS unit's knee_add/knee_rot equations released)")
     r.add_argument("--fallbacks", default=",".join(DEFAULT_FALLBACKS), metavar="LIST",
                    help="retries of an instant that fails with --method, in order, each from the instant's start: an "
-                        f"acceleration method ({', '.join(METHODS)}) or free-rotations (the knee's own "
-                        f"rotations for that instant, with --prescribed-rotations); 'none' = no retry (default {','.join(DEFAULT_FALLBACKS)})")
+                        f"acceleration method ({', '.join(METHODS)}), free-rotations (the knee's own rotations for "
+                        "that instant) or prescribed-rotations (the inputs' rotations for that instant); a retry "
+                        "identical to the main attempt is dropped; 'none' = no retry (default "
+                        f"{','.join(DEFAULT_FALLBACKS)})")
     r.add_argument("--grf-point", choices=["measured", "fitted"],
                    help="where the knee unit applies the GRF: the measured centre of pressure with the measured free "
                         "moment, or the sole point that reproduces the input's net knee moments (the source method, "

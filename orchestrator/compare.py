@@ -135,11 +135,13 @@ def check_same_inputs(a: Results, b: Results) -> None:
 # labels
 # --------------------------------------------------------------------------------------------------------------
 def options_mode(res: Results) -> str | None:
-    """The run's main mode from its options: False -> prescribed, None (default) / True -> the knee's own; None when
-    the file has no ``free_rotations`` option."""
-    if "free_rotations" not in res.options:
+    """The run's main mode from its options: the resolved mode when recorded (``options["resolved"]``), else
+    False -> prescribed, None (default) / True -> the knee's own; None when the file has neither."""
+    resolved = res.options.get("resolved", {})
+    value = resolved["free_rotations"] if "free_rotations" in resolved else res.options.get("free_rotations", "n/a")
+    if value == "n/a":
         return None
-    return PRESCRIBED if res.options["free_rotations"] is False else FREE
+    return PRESCRIBED if value is False else FREE
 
 
 def instant_modes(res: Results) -> list[str | None]:

@@ -57,7 +57,7 @@ from kneefmu.errors import InputError, ModelError
 from kneefmu.resources import DEFAULT_MUSCLE_SET, MUSCLE_SETS
 from kneefmu_fmus.host import close_log, open_log, process_callbacks
 from kneefmu.external_loads import GRF_POINT_MODES
-from kneefmu.stance_inputs import ANGLES, LEG_INERTIA, PELVIS, PELVIS_TRANSLATIONS, StanceInputs
+from kneefmu.stance_inputs import ANGLES, KNEE_TRANSLATIONS, LEG_INERTIA, PELVIS, PELVIS_TRANSLATIONS, StanceInputs
 
 from .acceleration import METHODS, Accelerator, make_accelerator, method_settings
 
@@ -278,8 +278,9 @@ class MasterOptions:
     #: (DEFAULT_ANKLE_RESERVES: 15 N·m for "34", 0 for "extended"), filled in by validate()
     ankle_reserve: float | None = None
     fallbacks: tuple[str, ...] = DEFAULT_FALLBACKS  #: retries of a failed instant, in order (methods, free-rotations)
-    grf_point: str | None = None             #: "measured" COP, "fitted" to the net knee moments; None: measured
-    #: when the inputs have a COP, else fitted
+    #: "measured" COP, "fitted" to the net knee moments; None: measured when the inputs have a COP and the pelvis
+    #: translations that place it and the knee FMU takes a COP, else fitted
+    grf_point: str | None = None
     inertia: bool = True                     #: apply the inputs' leg inertial loads (False: quasi-static knee)
 
     def validate(self) -> None:
@@ -435,8 +436,10 @@ class CoupledMaster:
         self.progress = progress
         o = self.options
         md_vars = [{v.name: v for v in read_model_description(str(f)).modelVariables} for f in (ms_fmu, knee_fmu)]
-        switchable = all(name in mv and mv[name].variability == "tunable"
-                         for mv, name in zip(md_vars, ("balance_knee_secondary", "free_secondary_rotations")))
+        #: both FMUs can switch to free knee ab/adduction and rotation between instants (tunable parameters)
+        self.can_free_rotations = switchable = all(
+            name in mv and mv[name].variability == "tunable"
+            for mv, name in zip(md_vars, ("balance_knee_secondary", "free_secondary_rotations")))
         if o.free_rotations and not switchable:
             raise InputError("free secondary rotations need a knee FMU with a tunable free_secondary_rotations and "
                              "an MS FMU with a tunable balance_knee_secondary", column="free_rotations",
@@ -469,10 +472,17 @@ class CoupledMaster:
                     knee_par[var] = val
             if self.free_rotations:
                 knee_par["free_secondary_rotations"] = True
-            self.grf_point = o.grf_point or ("measured" if inputs.cop is not None else "fitted")
-            if self.grf_point == "measured" and inputs.cop is None:
-                raise InputError("the measured GRF point needs inputs with a centre of pressure (cop_r_p* columns)",
-                                 column="grf_point", allowed="fitted")
+            missing = [why for why, ok in (
+                ("the inputs have no centre of pressure (cop_r_p* columns)", inputs.cop is not None),
+                ("the inputs have no pelvis translations (pelvis_t*_m columns) to place it",
+                 inputs.pelvis_translations is not None),
+                ("the knee FMU has no COP inputs", "grf_point" in md_vars[1] and "COP_x" in md_vars[1]))
+                if not ok]
+            if o.grf_point == "measured" and missing:
+                raise InputError("the measured GRF point cannot be used: " + "; ".join(missing), column="grf_point",
+                                 allowed="fitted")
+            #: where the knee FMU applies the GRF in this run
+            self.grf_point = o.grf_point or ("fitted" if missing else "measured")
             if "grf_point" in md_vars[1]:
                 knee_par["grf_point"] = GRF_POINT_MODES.index(self.grf_point)
             self.knee = FmuInstance(knee_fmu, "knee", start_time=t0, parameters=knee_par)
@@ -524,10 +534,6 @@ class CoupledMaster:
         self.f_lo = np.maximum(lo_hi[:, 0], 0.0)
         self.f_hi = lo_hi[:, 1]
         self.ms_default_pose = {n: ms.start(n) for n in ms_in if n.startswith("q_")}
-        #: both FMUs can switch to free knee ab/adduction and rotation between instants (tunable parameters)
-        self.can_free_rotations = all(
-            name in f.vars and f.vars[name].variability == "tunable"
-            for f, name in ((knee, "free_secondary_rotations"), (ms, "balance_knee_secondary")))
 
     # --- per-instant inputs ----------------------------------------------------------------------------------
     def _row(self, j: int) -> dict[str, np.ndarray]:
@@ -549,7 +555,9 @@ class CoupledMaster:
             vals[c] = float(v)
         inp = self.inputs
         if inp.pelvis_translations is not None:
-            vals.update({f"q_{c}": float(v) for c, v in zip(PELVIS_TRANSLATIONS, inp.pelvis_translations[j])})
+            vals.update({f"place_{c}": float(v) for c, v in zip(PELVIS_TRANSLATIONS, inp.pelvis_translations[j])})
+        if inp.knee_translations is not None:
+            vals.update({f"place_{c}": float(v) for c, v in zip(KNEE_TRANSLATIONS, inp.knee_translations[j])})
         if inp.cop is not None:
             vals.update({c: float(v) for c, v in zip(("COP_x", "COP_y", "COP_z"), inp.cop[j])})
             vals["T_free_y"] = float(inp.free_moment[j]) if inp.free_moment is not None else 0.0

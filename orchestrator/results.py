@@ -107,7 +107,8 @@ class ResultsFile:
             g["angles"] = inputs.angles
             g["moments"] = inputs.moments
             g["grf"] = inputs.grf
-            for name in ("cop", "knee_translations", "free_moment", "time"):
+            for name in ("cop", "knee_translations", "free_moment", "time", "pelvis", "pelvis_translations",
+                         "leg_inertia"):
                 v = getattr(inputs, name)
                 if v is not None:
                     g[name] = v

@@ -411,7 +411,7 @@ def _tibial_figure(mc: ModelCurves, refs: list[InVivoReference], title: str, out
             ax.hlines(r.value, *FIRST_PEAK_WINDOW, colors=c, linestyles=":", lw=1.5,
                       label=f"GC patient 5 first peak {r.quantity.split('_')[-1]} {r.value:g} BW{tag}")
     if mc.activity == "level_walking":
-        p = first_local_maximum(mc.pct, mc.tibial["total"])
+        p = find_peak(mc.pct, mc.tibial["total"], FIRST_PEAK_WINDOW)
         if p:
             ax.plot([p.pct], [p.value], "k*", ms=12, label=f"model first peak {p.value:.2f} BW at {p.pct:g} %")
     p = find_peak(mc.pct, mc.tibial["total"])

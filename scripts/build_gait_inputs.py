@@ -83,11 +83,7 @@ on the force plate signals, COP from the moment-preserving average; net joint mo
 computed by kneefmu's inverse dynamics on smith2019.osim. `opensim/walking_inverse_dynamics.sto` is copied as a
 source file only (its knee columns are not net joint moments; not used for the inputs).
 Built by `scripts/build_gait_inputs.py`.
-
-"""
-
-NOTICE_END = """
-The derived files are distributed under the same Apache-2.0 licence as the walking data.
+The derived walking file is distributed under the same Apache-2.0 licence as the walking data.
 """
 
 
@@ -99,7 +95,7 @@ def build(shared: Path) -> None:
     save_stance_csv(level, OUT / "level_walking_stance.csv")
     build_stair(shared, OUT)
     shutil.copyfile(shared / "gait" / "level_walking" / "LICENSE-opensim-jam.txt", OUT / "LICENSE-opensim-jam.txt")
-    (OUT / "NOTICE-gait.md").write_text(NOTICE + "\n" + NOTICE_SECTION + NOTICE_END, encoding="utf-8")
+    (OUT / "NOTICE-gait.md").write_text(NOTICE + "\n" + NOTICE_SECTION, encoding="utf-8")
     # the sourced keypoint table, for reference (copied verbatim)
     shutil.copyfile(shared / "gait" / "stair_ascent" / "stair_ascent_keypoints.csv",
                     OUT / "stair_ascent_keypoints.csv")

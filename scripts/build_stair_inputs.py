@@ -47,7 +47,7 @@ J Biomech 119:110320, doi:10.1016/j.jbiomech.2021.110320 — licensed **CC BY 4.
 `camargo2021/stair_ascent_stride_mean_sd.json`.
 Changes made by kneefmu (`scripts/build_stair_inputs.py`, `kneefmu.ensemble_inputs`): stance window cut and
 resampled to 101 points; scaled to 61.9 kg; angles converted from relative-to-standing to the model's absolute
-angles (knee and ankle +6.7 deg, pelvis tilt held at its stance mean); COP placed on the smith2019 leg; net joint
+angles (knee and ankle +6.7 deg); COP placed on the smith2019 leg; net joint
 moments computed on smith2019 (the source's own moments are used only as a check). The derived files are
 distributed under CC BY 4.0 with this attribution.
 """

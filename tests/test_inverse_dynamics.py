@@ -128,6 +128,10 @@ def test_smoothing_removes_noise_and_keeps_the_signal():
     np.testing.assert_allclose(vals[:, 1], 0.01 * mid, atol=1e-6)
     with pytest.raises(InputError, match="outside the motion"):
         mot(5.0)
+    # a file label mapped to a model coordinate is converted as that coordinate (rotational: degrees -> rad)
+    tab2 = OpenSimTable("synthetic.mot", ("time", "knee_angle_r"), data[:, :2], 1, 2, np.arange(t.size), {}, True)
+    mot2 = smooth_motion(tab2, skeleton=LegInverseDynamics().skeleton, rename={"knee_angle_r": "knee_flex_r"})
+    np.testing.assert_allclose(mot2.sample(mid, ["knee_flex_r"])[:, 0], vals[:, 0], atol=1e-12)
 
 
 def test_bad_inputs_name_the_variable(idyn):
@@ -150,7 +154,7 @@ def test_agrees_with_opensim_inverse_dynamics_over_walking_stance(idyn, tmp_path
     """Independent reference: OpenSim's InverseDynamicsTool on a copy of smith2019.osim stripped of every force,
     run in its own process (its bundled CasADi clashes with ours), fed the same smoothed kinematics (our 6 Hz filter, written at the IK's 200 Hz with 0.1 s margins, no filter in
     OpenSim) and the raw force-plate file; ours uses the raw plate samples at the frame times. Every right-leg
-    coordinate within 1 N·m or 2 % of its peak over stance."""
+    coordinate within 0.01 N·m over stance, the knee translations' generalized forces within 0.05 N."""
     from opensim_reference import RIGHT_CHAIN, inverse_dynamics_in_subprocess, write_storage
 
     from kneefmu.resources import default_osim_path
@@ -180,9 +184,14 @@ def test_agrees_with_opensim_inverse_dynamics_over_walking_stance(idyn, tmp_path
     for k, c in enumerate(EQUILIBRIUM_COORDINATES):
         theirs = ref[c + "_moment"][rows]
         err = np.max(np.abs(ours.moments[:, k] - theirs))
-        tol = max(1.0, 0.02 * np.max(np.abs(theirs)))
+        tol = 0.01  # N·m: same kinematics and loads, both exact dynamics; what is left is spline and step round-off
         report.append(f"{c}: max |ours - OpenSim| {err:.3f} N·m (tolerance {tol:.2f})")
         assert err < tol, "\n".join(report)
+    # the force half of the knee's net wrench (its generalized forces along the knee translations)
+    for k, c in enumerate(("knee_tx_r", "knee_ty_r", "knee_tz_r")):
+        err = np.max(np.abs(ours.knee_translation_forces[:, k] - ref[c + "_force"][rows]))
+        report.append(f"{c}: max |ours - OpenSim| {err:.4f} N")
+        assert err < 0.05, "\n".join(report)
     print("\n".join(report))
 
 

@@ -105,6 +105,9 @@ def test_grf_zero_force_and_bad_input():
         LegLoadInputs(np.array([0.0, 600.0, 0.0]))  # measured without a COP
     with pytest.raises(InputError, match="not under the foot"):
         place_leg_loads(sk, POSE, LegLoadInputs(np.array([0.0, 600.0, 0.0]), cop=np.array([3.0, 0.0, 0.0])))
+    # a COP beside a fitted point only serves its offset: one that is not under the foot is ignored, not an error
+    far = place_leg_loads(sk, POSE, _fitted([0.0, 600.0, 0.0], [5.0, 0.0, 0.0], cop=np.array([3.0, 0.0, 0.0])))
+    assert np.isnan(far.cop_offset)
 
 
 # ---------------------------------------------------------------------------------------------------- model

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kneefmu.errors import InputError
 from kneefmu.resources import gait_input_path
 from kneefmu.stance_inputs import load_stance_csv, resample
 from kneefmu_orchestrator.master import DEFAULT_METHOD, CoupledMaster, FmuInstance, MasterOptions
@@ -270,3 +271,19 @@ def test_stall_and_divergence_stop_an_attempt():
     # growth below 10 x the tolerance is not divergence: small residuals may bounce
     w = _StallWatch(o)
     assert not w.stalled(0, 0.1, 100.0) and not w.stalled(1, 5.0, 100.0)
+
+
+def test_grf_point_resolution(fmus, walking):
+    """The measured GRF point needs a COP, the pelvis translations that place it and a knee FMU with COP inputs:
+    asked for without them it is an error naming what is missing; by default the run then uses the fitted point."""
+    inp = resample(walking, [20.0, 25.0])  # the 2026-12-13 file: a COP but no pelvis translations
+    assert inp.cop is not None and inp.pelvis_translations is None
+    with pytest.raises(InputError, match="pelvis translations"):
+        CoupledMaster(fmus["ms"], fmus["knee"], inp, MasterOptions(grf_point="measured"))
+    with CoupledMaster(fmus["ms"], fmus["knee"], inp, MasterOptions()) as m:
+        assert m.grf_point == "fitted"
+    shipped = resample(load_stance_csv(gait_input_path("level_walking")), [20.0, 25.0])
+    with CoupledMaster(fmus["ms"], fmus["knee"], shipped, MasterOptions()) as m:
+        assert m.grf_point == "measured" and m.main_free_rotations
+    with CoupledMaster(fmus["ms"], fmus["double"], shipped, MasterOptions()) as m:  # no COP inputs, no switch
+        assert m.grf_point == "fitted" and not m.main_free_rotations

@@ -33,6 +33,15 @@ def check_every_instant(inp, res):
         assert abs(r.ms_outputs["M_mus_knee_flex_r"] - need) < 1.0 + o.moment_tolerance
         # a retried instant keeps the converging attempt's history and counts every attempt's knee solves
         assert r.strategy and (len(r.U_history) < r.iterations) == bool(r.failed_attempts)
+        # measured loads: the knee is loaded by the loads the input's net knee moments came from (the COP placed
+        # through the measured pose; 0.5 N·m for the subtalar/mtp angles the inputs do not carry). The knee's own
+        # ab/adduction and rotation turn the knee axes by d from the input's: the moments then differ by <= |M| d.
+        j = int(np.argmin(np.abs(inp.pct - r.pct)))
+        M_ext = np.array([r.knee_outputs[f"M_ext_{d}"] for d in KNEE_DOFS])
+        M_in = inp.moments[j, 3:6]
+        d = max(abs(r.knee_outputs["q_knee_add_r_eq"] - inp.angles[j, 4]),
+                abs(r.knee_outputs["q_knee_rot_r_eq"] - inp.angles[j, 5]))
+        assert np.all(np.abs(M_ext - M_in) < 0.5 + np.linalg.norm(M_in) * d), (r.pct, M_ext, M_in, d)
         tf = r.knee_outputs["tf_med_F"] + r.knee_outputs["tf_lat_F"]
         assert 0.2 * bw < tf < 12.0 * bw                                  # compressive, bounded
 

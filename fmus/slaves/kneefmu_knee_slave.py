@@ -7,12 +7,13 @@ in docs/conventions.md):
 * inputs  ``F_<muscle>`` (N, the 13 knee-crossing muscles; same names as the MS FMU's outputs),
   ``q_hip_flex_r q_hip_add_r q_hip_rot_r q_knee_flex_r q_knee_add_r q_knee_rot_r q_ankle_flex_r`` (rad),
   ``q_pelvis_tilt q_pelvis_list q_pelvis_rot`` (rad, default 0 = neutral pelvis),
-  ``q_pelvis_tx q_pelvis_ty q_pelvis_tz`` (m, place the leg in ground for the COP),
+  ``place_pelvis_tx|ty|tz``, ``place_knee_tx_r|ty_r|tz_r`` (m, the measured pose: place the leg in ground for the
+  COP),
   ``GRF_x GRF_y GRF_z`` (N, ground frame), ``COP_x COP_y COP_z`` (m, ground) and ``T_free_y`` (N.m, free moment
   about the vertical) for the measured GRF point, ``leg_inertial_f*`` (N) / ``leg_inertial_m*`` (N.m) the d'Alembert wrench
   of the bodies distal to the knee (ground axes, force at the tibia_r origin; 0 = quasi-static),
   ``M_id_knee_flex_r M_id_knee_add_r M_id_knee_rot_r`` (N.m, the net knee moments a fitted GRF point reproduces);
-* parameters ``grf_point`` (0 at the measured COP, 1 fitted to M_id_knee_*), ``contact_law`` (0 as the .osim says, 1 linear, 2 nonlinear), ``fidelity`` ("ef"),
+* parameters ``grf_point`` (0 at the measured COP, 1 fitted to M_id_knee_*, default 1), ``contact_law`` (0 as the .osim says, 1 linear, 2 nonlinear), ``fidelity`` ("ef"),
   ``warm_start_from_latest`` (Newton starts from the latest converged solution of the instance, also after a state
   restore: iterating at one communication point then costs a warm solve per iteration),
   ``force_tolerance`` (N), ``moment_tolerance`` (N.m), ``max_iterations``, ``pressure_output_dir`` (write the
@@ -41,7 +42,7 @@ import numpy as np
 from kneefmu import knee_model
 from kneefmu.knee_model import KNEE_ROT
 from kneefmu.knee_solver import TIBIAL_LOADS
-from kneefmu.external_loads import GRF_POINT_MODES, POSE_TRANSLATIONS, LegLoadInputs
+from kneefmu.external_loads import GRF_POINT_MODES, PLACEMENT_COORDS, LegLoadInputs
 from kneefmu.knee_unit import CONTACT_LAWS, POSE_INPUTS as POSE, KneeUnit
 from kneefmu.ligaments import ligament_group
 from kneefmu.ms_model import KNEE_DISTAL
@@ -82,9 +83,10 @@ class KneeModel(KneefmuSlave):
         self.add_real_array("pelvis", array_names("q_", PELVIS), causality="input", unit="rad", start=0.0,
                             min=-np.pi / 2, max=np.pi / 2,
                             description="Pelvis orientation in ground (orients the leg for gravity and the GRF)")
-        self.add_real_array("pelvis_t", array_names("q_", POSE_TRANSLATIONS), causality="input", unit="m",
-                            start=[sk.coordinates[c].default for c in POSE_TRANSLATIONS], min=-1e3, max=1e3,
-                            description="Pelvis translation in ground (places the leg for the measured COP)")
+        self.add_real_array("placement", array_names("place_", PLACEMENT_COORDS), causality="input", unit="m",
+                            start=[sk.coordinates[c].default for c in PLACEMENT_COORDS], min=-1e3, max=1e3,
+                            description="Measured pelvis / knee translation (IK): places the leg in ground for the "
+                                        "COP (the knee solves its own translations)")
         self.add_real_array("grf", ["GRF_x", "GRF_y", "GRF_z"], causality="input", unit="N", start=0.0,
                             min=-1e4, max=1e4, description="Ground reaction force on the right foot, ground frame")
         self.add_real_array("cop", ["COP_x", "COP_y", "COP_z"], causality="input", unit="m", start=0.0,
@@ -103,9 +105,10 @@ class KneeModel(KneefmuSlave):
         self.add_real_array("m_id", array_names("M_id_", KNEE_ROT), causality="input", unit="N.m", start=0.0,
                             min=-1e3, max=1e3, description="Net knee moment a fitted GRF point reproduces "
                                                            "(grf_point = 1)")
-        self.add_integer("grf_point", causality="parameter", start=0, min=0, max=1,
-                         description="GRF point of application: 0 the measured COP (inputs COP_*, T_free_y), 1 "
-                                     "fitted on the sole to reproduce M_id_knee_*")
+        self.add_integer("grf_point", causality="parameter", start=1, min=0, max=1,
+                         description="GRF point of application: 0 the measured COP (inputs COP_*, T_free_y, "
+                                     "place_*), 1 fitted on the sole to reproduce M_id_knee_* (default: a host that "
+                                     "sets no COP is not given a COP at the ground origin)")
         self.add_integer("contact_law", causality="parameter", start=0, min=0, max=2,
                          description="Contact pressure law: 0 as in the .osim, 1 linear, 2 nonlinear")
         self.add_string("fidelity", causality="parameter", start="ef",
@@ -194,8 +197,8 @@ class KneeModel(KneefmuSlave):
                              max_iterations=self.max_iterations)
 
     def step(self, t: float, dt: float) -> bool:
-        pose = dict(zip(POSE, self.pose)) | dict(zip(PELVIS, self.pelvis)) | dict(zip(POSE_TRANSLATIONS,
-                                                                                     self.pelvis_t))
+        pose = dict(zip(POSE, self.pose)) | dict(zip(PELVIS, self.pelvis)) | dict(zip(PLACEMENT_COORDS,
+                                                                                     self.placement))
         forces = dict(zip(self.muscles, self.F_in))
         measured = self.grf_point == 0
         given_cop = measured or bool(np.any(self.cop))  # fitted: a COP given too gives the fitted point's offset
@@ -221,7 +224,8 @@ class KneeModel(KneefmuSlave):
             cop = np.nan_to_num(c.center_of_pressure, nan=0.0)
             vals += [c.magnitude, *c.force, c.area, c.peak_pressure, c.mean_pressure, *cop]
         self.contact_out[:] = vals
-        self.tibial_out[:] = [v for c in TIBIAL_LOADS for v in (s.tibial[c].magnitude, *s.tibial[c].force)]
+        self.tibial_out[:] = [v for c in TIBIAL_LOADS for v in
+                              ((s.tibial[c].magnitude, *s.tibial[c].force) if c in s.tibial else (0.0,) * 4)]
         self.lig_group[:] = [s.ligament_forces.get(g, 0.0) for g in self._lig_groups]
         self.lig_bundle[:] = [s.ligament_bundle_forces[n] for n in self.knee.ligament_names]
         self.free_moment = res.external.free_moment_norm

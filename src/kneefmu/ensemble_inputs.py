@@ -18,10 +18,10 @@ force (BW) and the centre of pressure (m). What :func:`ensemble_stance` makes of
   (the mean standing knee angle of the source IK over its 22 subjects, LocoHub audit gt21-knee-gap-evidence) and
   ankle dorsiflexion +6.7 deg (a flat foot and a vertical thigh when standing: the foot keeps its measured angle).
   The pelvis sagittal angle (positive = the model's ``pelvis_tilt`` sense, a counter-clockwise rotation about ground
-  z seen from the right = posterior tilt; thigh = pelvis + hip in both) is held at its stance mean by default: its
-  9 deg swing within stance makes the thigh orientation inconsistent with the ensemble's own hip and knee moments
-  (see :func:`hypothesis_table`). Caveat: the same subjects' level walking reproduces its own knee moment without
-  the knee offset, so this correction is stair-specific and its cause is not established (docs/inputs.md).
+  z seen from the right = posterior tilt; thigh = pelvis + hip in both) is the measured curve (``pelvis=
+  "stance_mean"`` holds it at its stance mean, a sensitivity case: the hip and knee moments then agree better with the
+  ensemble's, but that discards a measured signal). Caveat: the same subjects' level walking reproduces its own knee
+  moment without the knee offset, so the offset is stair-specific and its cause is not established (docs/inputs.md).
   Hip ab/adduction and rotation, pelvis list and rotation: 0 (the model's neutral;
   no frontal or transverse data). Knee ab/adduction and rotation: ``knee_rotations`` (e.g. the model's passive path;
   None = 0), not data.
@@ -230,7 +230,7 @@ class KinematicsConvention:
     knee_offset_deg: float = STANDING_KNEE_DEG
     ankle_offset_deg: float = STANDING_KNEE_DEG
     hip_offset_deg: float = 0.0
-    pelvis: str = "stance_mean"
+    pelvis: str = "measured"
 
     def __post_init__(self):
         if self.pelvis not in ("stance_mean", "measured"):
@@ -477,7 +477,8 @@ def _provenance(end, T, kin: KinematicsConvention, cf: CopFrame, dynamic, pelvis
     pr = {
         "hip_flex_r": Provenance("measured", f"{camargo}: hip flexion, {rel}, + {kin.hip_offset_deg:g} deg"),
         "knee_flex_r": Provenance("measured", f"{camargo}: knee flexion, {rel}, + {kin.knee_offset_deg:.2f} deg "
-                                  "(mean standing knee angle of the source IK, 22 subjects)"),
+                                  "(mean standing knee angle of the source IK, 22 subjects; the stair ensemble's own moments agree better with it, "
+                                  "the same subjects' walking ensemble does not: a convention whose cause is not established)"),
         "ankle_flex_r": Provenance("measured", f"{camargo}: ankle dorsiflexion, {rel}, + {kin.ankle_offset_deg:.2f} "
                                    "deg (flat foot, vertical thigh when standing)"),
         "hip_add_r": Provenance("unspecified", "0: the model's neutral; the ensemble has no frontal-plane angles"),

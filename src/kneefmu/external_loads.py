@@ -6,7 +6,8 @@ Conventions
 -----------
 * World frame = OpenSim ground (x forward, y up, z right). The leg is placed in it by the prescribed pose: pelvis
   orientation and translation (``pelvis_tilt/list/rot``, ``pelvis_tx/ty/tz``; missing = 0 rotations, model default
-  translations) and the joint angles.
+  translations), the joint angles and the measured (IK) knee translations (:data:`PLACEMENT_COORDS`: they place
+  the COP on the foot as measured; the knee unit then solves its own translations, the COP fixed in the foot).
 * Knee moments ``tau`` (N·m) = generalized forces of knee_flex_r, knee_add_r, knee_rot_r (OpenSim ID sign: the
   moment the proximal side applies to the distal segment, positive in the positive coordinate direction), with the
   coordinate directions ``w_i`` (:meth:`kinematics.Skeleton.coordinate_directions`, origin ``o`` = tibia_proximal_r
@@ -56,8 +57,10 @@ TIBIA_GROUP_BODIES = ("tibia_proximal_r", "tibia_r", "talus_r", "calcn_r", "toes
 INERTIA_BODY = "tibia_r"
 GRF_POINT_MODES = ("measured", "fitted")
 #: A measured COP further than this from the calcaneus origin is not under the foot: an input error.
-MAX_COP_DISTANCE_M = 0.5
-POSE_TRANSLATIONS = ("pelvis_tx", "pelvis_ty", "pelvis_tz")
+MAX_COP_DISTANCE_M = 0.3
+#: Coordinates of the measured pose that only place the leg in ground for the COP (the knee unit solves its own
+#: knee translations): pelvis translation and the IK knee translations.
+PLACEMENT_COORDS = ("pelvis_tx", "pelvis_ty", "pelvis_tz", "knee_tx_r", "knee_ty_r", "knee_tz_r")
 
 
 @dataclass
@@ -189,12 +192,15 @@ def place_leg_loads(skeleton: Skeleton, q: dict[str, float], inputs: LegLoadInpu
     if inputs.cop is not None:
         cop_world = inputs.cop
         d = float(np.linalg.norm(cop_world - X_c.p))
-        if d > MAX_COP_DISTANCE_M:
+        if inputs.grf_point == "fitted" and d > MAX_COP_DISTANCE_M:
+            cop_world = None  # a COP given with a fitted point only serves its offset; this one is not under the foot
+        elif d > MAX_COP_DISTANCE_M:
             raise InputError(f"centre of pressure {np.round(cop_world, 3).tolist()} m is {d:.2f} m from the "
                              "calcaneus origin at the prescribed pose: not under the foot (check the pelvis "
                              "translations and the COP frame)", column="cop",
                              allowed=f"within {MAX_COP_DISTANCE_M} m of the foot")
-        fixed_free = fixed_free + np.array([0.0, inputs.free_torque, 0.0])
+        if inputs.grf_point == "measured":
+            fixed_free = fixed_free + np.array([0.0, inputs.free_torque, 0.0])
     fit_free = np.zeros(3)
     if inputs.grf_point == "measured":
         r = cop_world.copy()

@@ -117,12 +117,14 @@ def _butterworth_zero_lag(x: np.ndarray, fs: float, cutoff_hz: float, order: int
 
 
 def smooth_motion(table: OpenSimTable, *, in_degrees: bool | None = None, cutoff_hz: float = DEFAULT_CUTOFF_HZ,
-                  coordinates: Sequence[str] | None = None, skeleton: Skeleton | None = None) -> CoordinateMotion:
+                  coordinates: Sequence[str] | None = None, skeleton: Skeleton | None = None,
+                  rename: Mapping[str, str] | None = None) -> CoordinateMotion:
     """Coordinates of an IK motion table as smooth functions of time: zero-lag 4th-order Butterworth low-pass at
     ``cutoff_hz`` (0 or less: no filter), then a quintic interpolating spline. Rotational coordinates are converted
     from degrees when the file says ``inDegrees=yes`` (or ``in_degrees``); with ``skeleton`` the rotational ones are
     told from the translational ones by the model (a coordinate is rotational when it drives a joint rotation),
-    otherwise names ending in ``_tx``, ``_ty``, ``_tz`` (or ``_t?_r``/``_l``) are translations."""
+    otherwise names ending in ``_tx``, ``_ty``, ``_tz`` (or ``_t?_r``/``_l``) are translations. ``rename`` maps file
+    labels to model coordinate names (the motion is keyed, and told rotational, by the model name)."""
     deg = table.in_degrees if in_degrees is None else in_degrees
     if deg is None:
         raise InputError("header does not say inDegrees=yes/no; pass in_degrees", source=table.source,
@@ -138,8 +140,9 @@ def smooth_motion(table: OpenSimTable, *, in_degrees: bool | None = None, cutoff
     names = list(coordinates) if coordinates is not None else [lab for lab in table.labels if lab != "time"]
     rotational = _rotational_coordinates(skeleton) if skeleton is not None else None
     splines = {}
-    for n in names:
-        x = table.column(n)
+    for label in names:
+        x = table.column(label)
+        n = (rename or {}).get(label, label)
         is_rot = (n in rotational) if rotational is not None else not _looks_translational(n)
         if deg and is_rot:
             x = np.radians(x)

@@ -284,8 +284,14 @@ def _blend_loads(model: KneeModel, l0: KneeLoads, l1: KneeLoads, t: float) -> Kn
     def b(x0, x1):
         return (1.0 - t) * np.asarray(x0, float) + t * np.asarray(x1, float)
 
-    p0 = {(body, tuple(np.round(x, 12))): np.asarray(f, float) for body, x, f in l0.point_forces}
-    p1 = {(body, tuple(np.round(x, 12))): np.asarray(f, float) for body, x, f in l1.point_forces}
+    def by_point(loads: KneeLoads) -> dict:
+        out: dict = {}
+        for body, x, f in loads.point_forces:  # forces at the same point of the same body add up
+            key = (body, tuple(np.round(x, 12)))
+            out[key] = out.get(key, 0.0) + np.asarray(f, float)
+        return out
+
+    p0, p1 = by_point(l0), by_point(l1)
     zero = np.zeros(3)
     pf = tuple((body, np.array(x), b(p0.get((body, x), zero), p1.get((body, x), zero)))
                for body, x in dict.fromkeys(list(p0) + list(p1)))

@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .errors import InputError
-from .external_loads import POSE_TRANSLATIONS, LegLoadInputs, LegLoads, place_leg_loads
+from .external_loads import PLACEMENT_COORDS, LegLoadInputs, LegLoads, place_leg_loads
 from .knee_model import KneeLoads, KneeModel
 from .knee_solver import KneeSolution, solve_knee
 
@@ -137,11 +137,12 @@ class KneeUnit:
     def solve(self, pose: dict[str, float], muscle_forces: dict[str, float], loads: LegLoadInputs,
               initial: KneeSolution | dict | None = None) -> KneeUnitResult:
         """``pose``: the 7 prescribed angles (rad, :data:`POSE_INPUTS`; pelvis_tilt/list/rot (rad) and
-        pelvis_tx/ty/tz (m, place the leg in ground for the COP) optional); ``muscle_forces``: osim name -> tension (N)
+        the measured pelvis and knee translations (m, :data:`kneefmu.external_loads.PLACEMENT_COORDS`: they place the
+        leg in ground for the COP) optional); ``muscle_forces``: osim name -> tension (N)
         of knee-crossing muscles (missing = 0); ``loads``: GRF, COP, free moment, inertial loads (ground frame) or the
         net knee moments of a fitted GRF point (:class:`kneefmu.external_loads.LegLoadInputs`)."""
         for name in pose:
-            if name not in POSE_INPUTS + ("pelvis_tilt", "pelvis_list", "pelvis_rot") + POSE_TRANSLATIONS:
+            if name not in POSE_INPUTS + ("pelvis_tilt", "pelvis_list", "pelvis_rot") + PLACEMENT_COORDS:
                 raise InputError(f"unknown pose input {name!r}", column=name, allowed=", ".join(POSE_INPUTS))
         for name, f in muscle_forces.items():
             if name not in self.model.muscle_paths and name not in self.model.muscle_abbrev:
@@ -149,10 +150,10 @@ class KneeUnit:
                                  allowed=", ".join(self.muscles))
             if not np.isfinite(f) or f < 0:
                 raise InputError(f"muscle force {name} = {f}", column=name, allowed="finite, >= 0 N")
-        angles = {k: v for k, v in pose.items() if k not in POSE_TRANSLATIONS}
+        angles = {k: v for k, v in pose.items() if k not in PLACEMENT_COORDS}
         self.model.set_prescribed(angles)
         placed = place_leg_loads(self.model.skeleton, {**self.model.prescribed,
-                                                       **{k: pose[k] for k in POSE_TRANSLATIONS if k in pose}}, loads)
+                                                       **{k: pose[k] for k in PLACEMENT_COORDS if k in pose}}, loads)
         knee_loads = KneeLoads(muscle_forces=dict(muscle_forces), grf=placed.grf, grf_point_calcn=placed.point_calcn,
                                free_moment=placed.free_moment, point_forces=placed.point_forces)
         sol = solve_knee(self.model, angles, knee_loads, initial, tol_force=self.tol_force,
@@ -192,8 +193,9 @@ def passive_neutral_rotations(unit: KneeUnit, flexion: float, *, base_pose: dict
     the unbalanced knee_add/knee_rot moments with no muscle force, GRF or weight
     (:meth:`KneeUnit.solve_free_rotations` without loads, from ``start``). Returns (add, rot, solution).
 
-    This is the model's own passive path, used where no measured secondary rotations exist (the stair-ascent
-    reconstruction): prescribing rotations away from it costs about 5 N·m per degree of varus unloaded."""
+    This is the model's own passive path, the starting value where no measured secondary rotations exist (the
+    measured stair-ascent ensemble): prescribing rotations away from it costs about 5 N·m per degree of varus
+    unloaded."""
     pose = dict(base_pose or {}, knee_flex_r=flexion, knee_add_r=start[0], knee_rot_r=start[1])
     unloaded = LegLoadInputs(np.zeros(3), knee_moments=np.zeros(3), grf_point="fitted")
     res = unit.solve_free_rotations(pose, {}, unloaded, initial=initial, tolerance=tolerance,

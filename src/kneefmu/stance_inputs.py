@@ -450,10 +450,11 @@ def _plate_identifiers(ext_loads: str | Path, body: str) -> tuple[str, str, str]
     raise InputError(f"no ExternalForce applied to body '{body}'", source=src, column="applied_to_body")
 
 
-def _check_window(tab: OpenSimTable, t0: float, t1: float) -> None:
+def _check_window(tab: OpenSimTable, t0: float, t1: float, margin: float = 0.0) -> None:
     tt = tab.time
-    if t0 < tt[0] - 1e-9 or t1 > tt[-1] + 1e-9:
-        raise InputError(f"stance {t0:g}..{t1:g} s is outside the file's time range", source=tab.source,
+    if t0 - margin < tt[0] - 1e-9 or t1 + margin > tt[-1] + 1e-9:
+        what = f" (with {margin * 1e3:g} ms either side for the time derivatives)" if margin else ""
+        raise InputError(f"stance {t0:g}..{t1:g} s{what} is outside the file's time range", source=tab.source,
                          column="time", allowed=f"{tt[0]:g}..{tt[-1]:g} s")
 
 
@@ -524,7 +525,7 @@ def from_opensim(ik_mot: str | Path, id_sto: str | Path | None, grf_mot: str | P
     ik, gr = read_opensim_table(ik_mot), read_opensim_table(grf_mot)
     idt = read_opensim_table(id_sto) if id_sto is not None else None
     for tab in (ik, gr) + ((idt,) if idt is not None else ()):
-        _check_window(tab, heel_strike, toe_off)
+        _check_window(tab, heel_strike, toe_off, margin=2.5e-3 if (tab is ik and idt is None) else 0.0)
     deg = ik.in_degrees if in_degrees is None else in_degrees
     if deg is None:
         raise InputError("header does not say inDegrees=yes/no; pass in_degrees", source=ik.source,
@@ -562,9 +563,8 @@ def from_opensim(ik_mot: str | Path, id_sto: str | Path | None, grf_mot: str | P
         ours = [lab for lab in ik.labels if lab != "time"]
         unknown = [lab for lab in ours if lab not in idyn.skeleton.coordinates and lab not in file_labels]
         keep = [lab for lab in ours if lab not in unknown]
-        motion = smooth_motion(ik, in_degrees=deg, cutoff_hz=cutoff_hz, coordinates=keep, skeleton=idyn.skeleton)
-        # the model's names for the file's columns
-        motion.splines = {file_labels.get(lab, lab): sp for lab, sp in motion.splines.items()}
+        motion = smooth_motion(ik, in_degrees=deg, cutoff_hz=cutoff_hz, coordinates=keep, skeleton=idyn.skeleton,
+                               rename=file_labels)
         loads = idyn.solve(motion, t, grf, cop, free, dynamic=dynamic)
         moments = loads.moments
         leg_inertia = np.column_stack([loads.leg_inertial_force, loads.leg_inertial_moment])

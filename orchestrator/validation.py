@@ -289,7 +289,7 @@ def validation_rows(mc: ModelCurves, comak: ComakReference | None = None,
         gc_t = _ref(refs, "grand_challenge_patient5_first_peak_total")
         rows.append(_row(act, "total tibial load, first peak", "BW", out_t, first,
                          _ref_label(gc_t, "Grand Challenge patient 5 medial+lateral") if gc_t else "",
-                         gc_t.value if gc_t else np.nan, notes=fnotes))
+                         gc_t.value if gc_t else np.nan, notes=fnotes + _edge("first peak", first)))
         for part, arr, out, rid in (("medial", med, out_m, "grand_challenge_patient5_first_peak_medial"),
                                     ("lateral", lat, out_l, "grand_challenge_patient5_first_peak_lateral")):
             r = _ref(refs, rid)

@@ -155,3 +155,13 @@ def test_provenance_per_column(built, tmp_path):
         assert back.provenance == s.provenance
         for q in s.quantities():
             np.testing.assert_allclose(back.column(q), s.column(q), rtol=1e-9, atol=1e-12)
+
+
+def test_shipped_file_is_the_ensemble(built):
+    """The shipped stair file's sagittal angles and GRF are what the builder makes of the shipped ensemble (they do not
+    depend on the knee rotations): the file is not stale."""
+    from kneefmu.stance_inputs import load_stance_csv
+    shipped = load_stance_csv(models_dir() / "gait" / "stair_ascent_stance.csv")
+    for q in ("hip_flex_r", "knee_flex_r", "ankle_flex_r", "grf_r_vx", "grf_r_vy", "grf_r_vz"):
+        np.testing.assert_allclose(shipped.column(q), built.inputs.column(q), rtol=1e-8, atol=1e-9, err_msg=q)
+    np.testing.assert_allclose(shipped.pelvis, built.inputs.pelvis, atol=1e-9)

@@ -206,3 +206,16 @@ def test_reconstruct_rejects_crossed_timings():
     with pytest.raises(InputError, match="order"):
         reconstruct_curve(pct, tpl, [Keypoint("x", "max", 1.0, 80.0), Keypoint("x", "min", -1.0, 20.0)],
                           mode="scale")
+
+
+def test_shipped_gait_notice_is_what_the_build_writes():
+    import sys
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import build_gait_inputs
+        from build_stair_inputs import NOTICE_SECTION
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    text = (GAIT / "NOTICE-gait.md").read_text(encoding="utf-8")
+    assert text == build_gait_inputs.NOTICE + "\n" + NOTICE_SECTION
+    assert "reconstruction" not in text.lower() and "CC BY 4.0" in text

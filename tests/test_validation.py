@@ -247,3 +247,16 @@ def test_report_also_writes_the_validation(tmp_path):
     assert tmp_path / "rep" / "validation.csv" in files and "validation: goals met" in text
     files, text = make_report(_results_file(tmp_path / "no_tf.h5", knee_names=()), tmp_path / "rep2")
     assert "validation: not written" in text and not (tmp_path / "rep2" / "validation.csv").exists()
+
+
+def test_first_peak_is_the_loading_response_maximum_not_a_heel_strike_transient():
+    """A small heel-strike transient at 5 % before the larger loading-response hump at 25 %: the first peak is the
+    0-50 % maximum (25 %), and the note names the transient."""
+    med = _gauss(PCT, 0.4, 5.0, s=3.0) + _gauss(PCT, 1.8, 25.0) + _gauss(PCT, 1.5, 75.0)
+    lat = _gauss(PCT, 0.8, 5.0, s=3.0) + _gauss(PCT, 0.8, 25.0) + _gauss(PCT, 1.0, 75.0)
+    mc = ModelCurves("level_walking", PCT, 600.0, {"total": med + lat, "medial": med, "lateral": lat},
+                     {"total": "tib_F", "medial": "tib_med_F", "lateral": "tib_lat_F"}, muscles={})
+    rows = {r["quantity"]: r for r in validation_rows(mc, _comak(np.arange(0.0, 100.1, 1.0)))}
+    first = rows["total tibial load, first peak"]
+    assert first["model_pct"] == "25.0" and "5 %" in first["note"]
+    assert rows["medial share at the first peak"]["model_pct"] == "25.0"

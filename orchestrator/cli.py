@@ -382,7 +382,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--pct", default="0:100:5", help="instants in %% stance: start:stop:step (stop included) or a "
                    "comma list (default 0:100:5 = 21 instants)")
     r.add_argument("--body-mass", type=float, metavar="KG", help="scale the inputs to this body mass (normalised "
-                   f"inputs: default {DEFAULT_MASS_KG} kg; SI inputs: rescaled from their own mass)")
+                   f"inputs: default {DEFAULT_MASS_KG} kg; SI inputs: rescaled from their own mass; the model's leg "
+                   "weights do not scale, so rescaled net moments no longer match the measured loads exactly)")
     r.add_argument("--method", default=DEFAULT_METHOD, choices=list(METHODS),
                    help=f"interface acceleration (on the interface chosen by --interface; default {DEFAULT_METHOD}, see "
                         "benchmarks/bench_coupled.py)")

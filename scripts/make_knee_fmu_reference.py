@@ -33,6 +33,7 @@ def case_inputs(ms: MusculoskeletalUnit, knee: KneeUnit, activity: str, pct: flo
     F = {n: float(f) * scale for n, f in zip(ms.model.names, forces) if n in knee.muscles}
     pose.update(dict(zip(PELVIS, map(float, inp.pelvis[0]))))
     pose.update(dict(zip(PELVIS_TRANSLATIONS, map(float, inp.pelvis_translations[0]))))
+    pose.update(dict(zip(KNEE_TRANSLATIONS, map(float, inp.knee_translations[0]))))  # place the COP (measured pose)
     return {"activity": activity, "pct": pct, "scale": scale, "pose": pose, "forces": F,
             "grf": list(map(float, inp.grf[0])), "cop": list(map(float, inp.cop[0])),
             "free_torque": float(inp.free_moment[0]), "leg_inertia": list(map(float, inp.leg_inertia[0]))}

@@ -12,7 +12,7 @@ from fmpy import read_model_description
 from fmpy.validation import validate_fmu
 
 from kneefmu_orchestrator.master import FmuInstance
-from kneefmu.external_loads import LegLoadInputs
+from kneefmu.external_loads import PLACEMENT_COORDS, LegLoadInputs
 from kneefmu.knee_unit import KneeUnit
 from kneefmu.stance_inputs import LEG_INERTIA
 
@@ -29,7 +29,7 @@ def fmu_path(knee_fmu):
 
 
 def _inputs(case) -> dict:
-    vals = {f"q_{k}": v for k, v in case["pose"].items()}
+    vals = {(f"place_{k}" if k in PLACEMENT_COORDS else f"q_{k}"): v for k, v in case["pose"].items()}
     vals.update({f"F_{k}": v for k, v in case["forces"].items()})
     vals.update(dict(zip(("GRF_x", "GRF_y", "GRF_z"), case["grf"])))
     vals.update(dict(zip(("COP_x", "COP_y", "COP_z"), case["cop"])))
@@ -75,7 +75,7 @@ def test_model_description(fmu_path, ms_fmu):
 
 
 def test_fmu_matches_reference_and_library(fmu_path):
-    drv = FmuInstance(fmu_path, "knee")
+    drv = FmuInstance(fmu_path, "knee", parameters={"grf_point": 0})  # the cases are measured-COP instants
     unit = KneeUnit()
     warm = None
     try:
@@ -109,7 +109,7 @@ def test_fmu_matches_reference_and_library(fmu_path):
 
 
 def test_state_restore_repeats_a_warm_step(fmu_path):
-    drv = FmuInstance(fmu_path, "knee_state", parameters={"warm_start_from_latest": False})
+    drv = FmuInstance(fmu_path, "knee_state", parameters={"warm_start_from_latest": False, "grf_point": 0})
     try:
         c0, c1 = REFERENCE["cases"][0], REFERENCE["cases"][1]
         drv.set(_inputs(c0))
@@ -135,7 +135,7 @@ def test_state_restore_repeats_a_warm_step(fmu_path):
 
 
 def test_bad_input_and_non_convergence_are_discarded(fmu_path):
-    drv = FmuInstance(fmu_path, "knee_bad", parameters={"max_iterations": 1})
+    drv = FmuInstance(fmu_path, "knee_bad", parameters={"max_iterations": 1, "grf_point": 0})
     try:
         case = REFERENCE["cases"][0]
         bad = _inputs(case)

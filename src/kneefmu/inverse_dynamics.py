@@ -200,11 +200,6 @@ class LegInverseDynamics:
         self._com = {b: np.asarray(self.model.bodies[b].mass_center, float) for b in self.leg_bodies}
         self._inertia = {b: _inertia_matrix(self.model.bodies[b].inertia) for b in self.leg_bodies}
 
-    @property
-    def knee_bodies(self) -> list[str]:
-        """The bodies distal to the knee (their weights and inertia are the knee unit's leg loads)."""
-        return list(self.distal["knee_r"])
-
     # --- kinematics ---------------------------------------------------------------------------------------------
     def _poses(self, q: dict[str, float]) -> dict[str, Transform]:
         return self.skeleton.body_transforms(q, self.leg_bodies)

@@ -25,13 +25,14 @@ import shutil
 import sys
 from pathlib import Path
 
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from kneefmu.ligaments import ligament_group  # noqa: E402
 from kneefmu.errors import ModelError  # noqa: E402
+from kneefmu.gait_io import read_opensim_table  # noqa: E402
+from kneefmu.ms_model import load_muscle_table  # noqa: E402
 from kneefmu.osim import load_osim  # noqa: E402
 from kneefmu.validation_refs import COMAK_MUSCLE_GROUPS, IN_VIVO_COLUMNS, LIGAMENT_REFERENCE_GROUPS  # noqa: E402
 
@@ -48,30 +49,16 @@ FREGLY = ("Fregly BJ, Besier TF, Lloyd DG, Delp SL, Banks SA, Pandy MG, D'Lima D
 FREGLY_URL = "issue 9 (kneefmu); the paper: https://pmc.ncbi.nlm.nih.gov/articles/PMC4067494"
 
 
-def read_sto(path: Path) -> tuple[list[str], np.ndarray]:
-    """OpenSim storage file -> (column names, data rows)."""
-    lines = path.read_text().splitlines()
-    k = next(i for i, line in enumerate(lines) if line.strip() == "endheader")
-    names = lines[k + 1].split("\t")
-    data = np.array([[float(v) for v in line.split("\t")] for line in lines[k + 2:] if line.strip()])
-    return names, data
-
-
-def muscles_34(path: Path) -> dict[str, str]:
-    """osim_name -> group of models/ms/muscles_34.csv."""
-    rows = [line for line in path.read_text().splitlines() if line and not line.startswith("#")]
-    return {r["osim_name"]: r["group"] for r in csv.DictReader(io.StringIO("\n".join(rows)))}
-
-
 def fmt(v: float, digits: int = 6) -> str:
     return f"{v:.{digits}f}"
 
 
 def build_comak(shared: Path) -> list[str]:
     src = shared / "gait" / "level_walking" / "comak" / "walking_force.sto"
-    names, data = read_sto(src)
+    tab = read_opensim_table(src)
+    names, data = list(tab.labels), tab.data
     col = {n: j for j, n in enumerate(names)}
-    table = muscles_34(ROOT / "models" / "ms" / "muscles_34.csv")
+    table = {m.osim_name: m.group for m in load_muscle_table(ROOT / "models" / "ms" / "muscles_34.csv")}
     mass = round(float(sum(b.mass for b in load_osim(ROOT / "models" / "smith2019" / "smith2019.osim")
                            .bodies.values())), 4)
     t = data[:, col["time"]]

@@ -38,7 +38,8 @@ import numpy as np
 
 from kneefmu.errors import InputError
 from kneefmu.validation_refs import (COMAK_MUSCLE_GROUPS, LIGAMENT_REFERENCE_GROUPS, ComakReference,
-                                     InVivoReference, load_comak_reference, load_in_vivo_references)
+                                     ComakKinematics, InVivoReference, load_comak_kinematics,
+                                     load_comak_reference, load_in_vivo_references)
 
 from .results import Results, load_results
 
@@ -54,7 +55,8 @@ COMAK_RATIO_TOLERANCE = 0.30
 COMAK_TIMING_TOLERANCE_PCT = 5.0
 COMAK_GOAL_GROUPS = ("vasti", "hamstrings", "gastrocnemii", "soleus")
 LABELS = {"vasti": "vasti", "rectus_femoris": "rectus femoris", "hamstrings": "hamstrings",
-          "biceps_femoris": "biceps femoris", "gastrocnemii": "gastrocnemii", "soleus": "soleus"}
+          "biceps_femoris": "biceps femoris", "gastrocnemii": "gastrocnemii", "soleus": "soleus",
+          "knee_add_r": "knee ab/adduction", "knee_rot_r": "knee rotation"}
 COLUMNS = ("activity", "quantity", "unit", "model_output", "model_peak", "model_pct", "reference", "ref_value",
            "ref_low", "ref_high", "ref_pct", "ratio", "timing_offset_pct", "goal", "meets_goal", "note")
 
@@ -138,6 +140,7 @@ class ModelCurves:
     muscles: dict[str, np.ndarray] = field(default_factory=dict)
     ligaments: dict[str, np.ndarray] = field(default_factory=dict)
     ligament_outputs: dict[str, str] = field(default_factory=dict)
+    rotations: dict[str, np.ndarray] = field(default_factory=dict)  #: knee_add_r, knee_rot_r used by the solve, rad
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -207,6 +210,9 @@ def model_curves(res: Results) -> ModelCurves:
             mc.notes.append(f"ligament {lig}: only {', '.join('lig_' + p for p in present)} in the results file")
         mc.ligaments[lig] = np.sum([series(f"lig_{p}", "knee") for p in present], axis=0) / bw
         mc.ligament_outputs[lig] = " + ".join(f"lig_{p}" for p in present)
+    for c in ("knee_add_r", "knee_rot_r"):
+        if f"q_{c}_eq" in knee:
+            mc.rotations[c] = series(f"q_{c}_eq", "knee")
     return mc
 
 
@@ -245,8 +251,20 @@ def _ref_label(r: InVivoReference, short: str) -> str:
     return short + ("" if r.independently_sourced else " [issue 9, not independently sourced]")
 
 
+def rotation_difference(pct, model_rad, ref_pct, ref_rad) -> tuple[float, float]:
+    """(rms, max |difference|) in degrees of a model angle against a reference curve interpolated at the model's
+    instants (NaN instants skipped, no extrapolation beyond the reference's rows)."""
+    pct, m = np.asarray(pct, float), np.asarray(model_rad, float)
+    ok = np.isfinite(m) & (pct >= ref_pct[0] - 1e-9) & (pct <= ref_pct[-1] + 1e-9)
+    if not ok.any():
+        return float("nan"), float("nan")
+    d = np.degrees(m[ok] - np.interp(pct[ok], ref_pct, ref_rad))
+    return float(np.sqrt(np.mean(d ** 2))), float(np.max(np.abs(d)))
+
+
 def validation_rows(mc: ModelCurves, comak: ComakReference | None = None,
-                    refs: list[InVivoReference] | None = None) -> list[dict]:
+                    refs: list[InVivoReference] | None = None,
+                    comak_kinematics: ComakKinematics | None = None) -> list[dict]:
     """The table (one dict per row, keys :data:`COLUMNS`)."""
     refs = load_in_vivo_references() if refs is None else refs
     act, pct = mc.activity, mc.pct
@@ -342,6 +360,16 @@ def validation_rows(mc: ModelCurves, comak: ComakReference | None = None,
             rows.append(_row(act, f"{lig} force, stance peak", "BW", mc.ligament_outputs[lig], p,
                              "COMAK" if c else "COMAK: none (walking_force.sto has no ligament forces)",
                              c.value if c else np.nan, ref_pct=c.pct if c else np.nan, notes=_edge("model peak", p)))
+        kin = load_comak_kinematics() if comak_kinematics is None and mc.rotations else comak_kinematics
+        for c, arr in mc.rotations.items():
+            rms, worst = rotation_difference(pct, arr, kin.pct, kin.angles[c])
+            ref = np.degrees(kin.angles[c])
+            m = np.degrees(arr[np.isfinite(arr)])
+            rows.append(_row(act, f"{LABELS.get(c, c)} vs COMAK, rms difference", "deg", f"q_{c}_eq", None,
+                             "COMAK solved secondary kinematics (lenhart2015, peer model)", ref_low=float(ref.min()),
+                             ref_high=float(ref.max()), value=rms, digits=2,
+                             notes=[f"model range {m.min():.1f}..{m.max():.1f} deg, largest difference {worst:.1f} deg; "
+                                    "reference = COMAK's range"]))
     return rows
 
 
@@ -463,6 +491,25 @@ def _muscle_figure(mc: ModelCurves, comak: ComakReference, title: str, out: Path
     return _save(fig, out)
 
 
+def _rotation_figure(mc: ModelCurves, kin: ComakKinematics, title: str, out: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    from .report import _save
+
+    fig, axes = plt.subplots(1, len(mc.rotations), figsize=(11, 4.2), squeeze=False)
+    for ax, (c, arr) in zip(axes[0], mc.rotations.items()):
+        ax.plot(mc.pct, np.degrees(arr), "o-", ms=3, color="tab:blue", label="model (q_%s_eq)" % c)
+        ax.plot(kin.pct, np.degrees(kin.angles[c]), "-", color="tab:orange", label="COMAK")
+        rms, worst = rotation_difference(mc.pct, arr, kin.pct, kin.angles[c])
+        ax.set(xlim=(0, 100), xlabel="% stance", ylabel="deg",
+               title=f"{LABELS.get(c, c)}: rms difference {rms:.1f} deg (max {worst:.1f})")
+        ax.title.set_fontsize(9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"Knee secondary rotations vs COMAK (lenhart2015, same trial; peer model) — {title}", fontsize=10)
+    return _save(fig, out)
+
+
 def _ligament_figure(mc: ModelCurves, comak: ComakReference, title: str, out: Path) -> Path:
     import matplotlib.pyplot as plt
 
@@ -511,6 +558,8 @@ def make_validation(results_path: str | Path, out_dir: str | Path, *, comak: Com
     if mc.activity == "level_walking":
         files.append(_muscle_figure(mc, comak, title, out / "validation_muscles.png"))
         files.append(_ligament_figure(mc, comak, title, out / "validation_ligaments.png"))
+        if mc.rotations:
+            files.append(_rotation_figure(mc, load_comak_kinematics(), title, out / "validation_knee_rotations.png"))
     n_ok = int(np.sum(np.isfinite(mc.tibial["total"])))
     header = (f"validation of {Path(results_path).name} ({mc.activity}, {n_ok} of {len(mc.pct)} instants "
               f"converged; BW = {mc.body_weight:.1f} N)\ntibial load: {mc.tibial_source}")

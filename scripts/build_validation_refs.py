@@ -138,6 +138,35 @@ def build_comak(shared: Path) -> list[str]:
     return notes
 
 
+def build_comak_kinematics(shared: Path) -> None:
+    """COMAK's solved knee ab/adduction and rotation of the walking trial over right stance (deg, as the source)."""
+    src = shared / "gait" / "level_walking" / "comak" / "walking_values.sto"
+    tab = read_opensim_table(src)
+    if tab.in_degrees is not True:
+        raise SystemExit(f"{src}: expected inDegrees=yes")
+    t = tab.time
+    rows = (t >= HEEL_STRIKE - 1e-9) & (t <= TOE_OFF + 1e-9)
+    pct = 100.0 * (t[rows] - HEEL_STRIKE) / (TOE_OFF - HEEL_STRIKE)
+    cols = ("knee_add_r", "knee_rot_r")
+    head = ["# kneefmu validation reference: COMAK's solved knee secondary rotations of the walking trial over right "
+            "stance",
+            "# source: " + COMAK_SOURCE.replace("walking_force.sto", "walking_values.sto"),
+            "# made_by: scripts/build_validation_refs.py",
+            f"# heel_strike_s: {HEEL_STRIKE:.4f}",
+            f"# toe_off_s: {TOE_OFF:.4f}",
+            "# units: time_s s; pct_stance = 100 (time_s - heel_strike_s) / (toe_off_s - heel_strike_s); <coordinate>_deg "
+            "deg (knee_r coordinates of lenhart2015 = smith2019: + adduction, + internal rotation)",
+            "# note: COMAK solved these with its muscles and the knee's ligaments and contact together (lenhart2015, no "
+            "menisci): a peer result, not a measurement"]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["time_s", "pct_stance"] + [f"{c}_deg" for c in cols])
+    vals = [tab.column(c)[rows] for c in cols]
+    for i in range(int(rows.sum())):
+        w.writerow([fmt(t[rows][i], 4), fmt(pct[i])] + [fmt(v[i]) for v in vals])
+    (OUT / "comak_walking_kinematics.csv").write_text("\n".join(head) + "\n" + buf.getvalue())
+
+
 #: In-vivo and published references. ``keypoint``: the 'quantity' text of the row of stair_ascent_keypoints.csv
 #: the citation / URL / quote are copied from, and ``expect`` the value that row must hold (as written there).
 IN_VIVO: list[dict] = [
@@ -244,6 +273,10 @@ NOTICE = """# NOTICE — validation reference data (models/validation/)
 Made by `scripts/build_validation_refs.py` from `shared/data` (deterministic). Read by `kneefmu.validation_refs`;
 compared with a run by `kneefmu validate` (docs/validation.md).
 
+## comak_walking_kinematics.csv
+From the same repository and commit, `.../results/comak/walking_values.sto`: COMAK's solved knee ab/adduction and
+rotation (degrees) of the same trial, right stance rows only, with % stance (Apache-2.0).
+
 ## comak_walking_forces.csv
 Derived from the public repository **clnsmith/opensim-jam** (Apache License 2.0, see `LICENSE-opensim-jam.txt`
 in this folder), commit fb77705, `opensim-jam-release/examples/walking/results/comak/walking_force.sto`: the
@@ -279,6 +312,7 @@ the stored copies.
 def build(shared: Path) -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     build_comak(shared)
+    build_comak_kinematics(shared)
     build_in_vivo(shared)
     shutil.copyfile(shared / "gait" / "level_walking" / "LICENSE-opensim-jam.txt", OUT / "LICENSE-opensim-jam.txt")
     (OUT / "NOTICE-validation.md").write_text(NOTICE)

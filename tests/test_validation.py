@@ -260,3 +260,26 @@ def test_first_peak_is_the_loading_response_maximum_not_a_heel_strike_transient(
     first = rows["total tibial load, first peak"]
     assert first["model_pct"] == "25.0" and "5 %" in first["note"]
     assert rows["medial share at the first peak"]["model_pct"] == "25.0"
+
+
+def test_comak_kinematics_extract_equals_the_source_columns():
+    from kneefmu.gait_io import read_opensim_table
+    from kneefmu.validation_refs import load_comak_kinematics
+    src = SHARED_STO.parent / "walking_values.sto"
+    assert src.is_file(), f"{src}: the COMAK source file (shared/data beside the checkout) is missing"
+    tab = read_opensim_table(src)
+    kin = load_comak_kinematics()
+    rows = (tab.time >= HS - 1e-9) & (tab.time <= TO + 1e-9)
+    np.testing.assert_allclose(kin.pct, 100 * (tab.time[rows] - HS) / (TO - HS), atol=1e-6)
+    for c in ("knee_add_r", "knee_rot_r"):
+        np.testing.assert_allclose(np.degrees(kin.angles[c]), tab.column(c)[rows], atol=1e-6)
+
+
+def test_rotation_difference_closed_form():
+    from kneefmu_orchestrator.validation import rotation_difference
+    ref_pct = np.linspace(0.0, 100.0, 201)
+    ref = np.radians(2.0 * np.sin(np.pi * ref_pct / 100.0))
+    model = np.radians(2.0 * np.sin(np.pi * PCT / 100.0) + 1.5)      # a constant 1.5 deg offset
+    model[3] = np.nan                                                # a failed instant is skipped
+    rms, worst = rotation_difference(PCT, model, ref_pct, ref)
+    assert rms == pytest.approx(1.5, abs=1e-3) and worst == pytest.approx(1.5, abs=1e-3)

@@ -1,7 +1,11 @@
 """Reference data for the validation report (``models/validation/``): data access only, no physics.
 
-Two files, both made by ``scripts/build_validation_refs.py`` (sources and licences in
+Three files, all made by ``scripts/build_validation_refs.py`` (sources and licences in
 ``models/validation/NOTICE-validation.md``):
+
+``comak_walking_kinematics.csv`` — :func:`load_comak_kinematics` -> :class:`ComakKinematics`
+    COMAK's solved knee ab/adduction and rotation of the same trial (``walking_values.sto``), columns ``time_s``,
+    ``pct_stance``, ``knee_add_r_deg``, ``knee_rot_r_deg`` (degrees in the file, radians in the loader).
 
 ``comak_walking_forces.csv`` — :func:`load_comak_reference` -> :class:`ComakReference`
     The source project's own COMAK result for the same walking trial (clnsmith/opensim-jam,
@@ -131,6 +135,31 @@ class ComakReference:
             raise InputError(f"no group '{group}' in the COMAK reference", source=str(self.path or ""),
                              allowed=", ".join(self.forces))
         return self.forces[group] / self.body_weight
+
+
+@dataclass
+class ComakKinematics:
+    """COMAK's solved knee secondary rotations over right stance."""
+
+    pct: np.ndarray                          #: % stance
+    angles: dict[str, np.ndarray]            #: knee_add_r, knee_rot_r -> rad
+    path: Path | None = None
+
+
+def load_comak_kinematics(path: str | Path | None = None) -> ComakKinematics:
+    """Read ``comak_walking_kinematics.csv`` (default: the shipped one)."""
+    p = Path(path) if path is not None else validation_dir() / "comak_walking_kinematics.csv"
+    if not p.is_file():
+        raise InputError("COMAK kinematics file does not exist (scripts/build_validation_refs.py makes it)",
+                         source=str(p))
+    rows = list(csv.reader(io.StringIO(_body(p.read_text()))))
+    header, data = rows[0], np.array([[float(v) for v in r] for r in rows[1:] if r], dtype=float)
+    col = {h: j for j, h in enumerate(header)}
+    for need in ("pct_stance", "knee_add_r_deg", "knee_rot_r_deg"):
+        if need not in col:
+            raise InputError("missing column", source=str(p), column=need)
+    return ComakKinematics(data[:, col["pct_stance"]],
+                           {c: np.radians(data[:, col[c + "_deg"]]) for c in ("knee_add_r", "knee_rot_r")}, p)
 
 
 def load_comak_reference(path: str | Path | None = None) -> ComakReference:

@@ -7,11 +7,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kneefmu.errors import InputError
+from knee_cases import EXTERNAL, FORCES, POSE
+from kneefmu.errors import ConvergenceError, InputError
 from kneefmu.geometry.transforms import Transform
-from kneefmu.knee.continuum.subsystem import IsotropicContinuumKnee, decode_fe_state, encode_fe_state
+from kneefmu.knee.continuum.subsystem import (
+    MAX_MULTIPLIER_UPDATES,
+    IsotropicContinuumKnee,
+    decode_fe_state,
+    encode_fe_state,
+)
 from kneefmu.knee.continuum.tissue_outputs import ZONES, write_tissue_vtu, zone_stresses
 from kneefmu.knee.continuum.volume_mesh import Resolution
+from kneefmu.knee.interface import KneeLoadSet, SolveOptions
 from kneefmu.knee.rigid_ef.mechanics import GROUP_REF_BODY, GROUPS
 from kneefmu.knee.rigid_ef.subsystem import ElasticFoundationKnee
 from kneefmu.vocabulary import TF_SPLIT
@@ -122,3 +129,34 @@ def test_zone_stresses_and_vtu_of_a_pressed_knee(pressed, tmp_path):
     np.testing.assert_allclose(m.points, part.mesh.nodes)
     assert m.cell_data["cauchy_stress"][0].shape == (part.mesh.n_cells, 9)
     assert np.abs(m.point_data["displacement"]).max() > 1e-5  # the pressed tissue has moved (> 10 µm)
+
+
+def test_small_mesh_knee_solve_converges_and_balances_like_the_ef_knee(knee):
+    """A whole knee solve at fe-isotropic on the small mesh: the loaded case of tests/knee_cases.py (prescribed
+    rotations), from the ef predictor. It meets the ef criteria; the total tibial contact load, which the tibia's
+    equilibrium with the same muscle forces and external loads fixes up to the ligaments' share, is within 20 % of
+    the ef knee's; a restart from its own state needs no iteration; the opt-in augmented-Lagrangian loop refuses a
+    penetration above its tolerance when it may not update, naming it."""
+    loads = KneeLoadSet(dict(FORCES), EXTERNAL)
+    options = SolveOptions(free_rotations=False)
+    ef = ElasticFoundationKnee().solve(dict(POSE), loads, options)
+    knee.tissue.reset_state()
+    out = knee.solve(dict(POSE), loads, options)
+    penetration = knee.tissue.max_penetration()
+    print(f"\nsmall fe knee: {out.iterations} its, {out.solve_time:.1f} s; tibial load {out.tibial['tib'][0]:.1f} N "
+          f"(ef {ef.tibial['tib'][0]:.1f} N); penetration {penetration * 1e3:.4f} mm")
+    assert out.residual_force < options.force_tolerance and out.residual_moment < options.moment_tolerance
+    assert out.tibial["tib"][0] == pytest.approx(ef.tibial["tib"][0], rel=0.2)
+    assert 0.0 < penetration < 2e-3
+    state = knee.tissue.get_state()
+    knee.penetration_tolerance, knee.max_multiplier_updates = 0.5 * penetration, 0
+    try:
+        with pytest.raises(ConvergenceError, match="still penetrates") as e:
+            knee._augmented_lagrangian(dict(POSE), loads, options, out)
+        assert e.value.residual == pytest.approx(penetration)
+    finally:
+        knee.penetration_tolerance, knee.max_multiplier_updates = None, MAX_MULTIPLIER_UPDATES
+    np.testing.assert_array_equal(knee.tissue.get_state(), state)
+    again = knee.solve(dict(POSE), loads, SolveOptions(free_rotations=False, start=out.state))
+    assert again.iterations == 0
+    np.testing.assert_allclose(again.tibial["tib"][1], out.tibial["tib"][1], atol=1e-2)

@@ -398,3 +398,86 @@ def test_anderson_acceleration_leaves_the_solution_unchanged(blocks):
     model.anderson_depth = 3
     np.testing.assert_allclose(results[1].W, results[0].W, rtol=0, atol=1e-7 * np.abs(results[0].W).max())
     np.testing.assert_allclose(results[1].u, results[0].u, rtol=0, atol=1e-9 * np.abs(results[0].u).max())
+
+
+def test_inexact_evaluation_returns_the_linearised_equilibrium_wrench(blocks):
+    """An inexact evaluation (tolerance above force_tol) that stops at the tangent predictor returns the wrench of the
+    linearised tissue equilibrium: its error against the equilibrium wrench is second order in the predictor's
+    residual (the uncorrected wrench's is first order), and the stored start u + δu is nearer equilibrium."""
+    model, P = blocks
+    direction = np.r_[2e-3, -1e-3, 1.5e-3, 1e-5, -2e-5, 1.5e-5]
+    radius = model.linearization_radius
+    try:
+        corrected, plain, residual = [], [], []
+        for h in (1.0, 0.5):
+            near = moved(P, "tibia_proximal_r", h * direction)
+            model.reset_state()
+            exact = model.evaluate(near, jacobian=False).W[TIB]
+            model.reset_state()
+            model.evaluate(P, jacobian=True)                        # the stored solution and its predictor
+            model.linearization_radius = 10.0                       # the predictor is taken as it is
+            n0 = model.stats["linearized"]
+            r = model.evaluate(near, jacobian=True, force_tol=1e-6)
+            model.linearization_radius = radius
+            assert r.iterations == 0 and model.stats["linearized"] == n0 + 1
+            start = np.linalg.norm(model._total(model._poses(near), model.u, None, 1)[1][model.free])
+            corrected.append(np.linalg.norm(r.W[TIB][3:] - exact[3:]))
+            plain.append(np.linalg.norm(r.pairs["tf_contact"].force - exact[3:]))   # the wrench at the solved u
+            residual.append((r.residual, start))
+        print(f"\nlinearised wrench: force error {corrected} N corrected, {plain} N plain; tissue residual "
+              f"(predictor, stored start) {residual} N")
+        for c, p, (r0, r1) in zip(corrected, plain, residual, strict=True):
+            assert c < 0.05 * p
+            assert r1 < 0.05 * r0
+        assert plain[0] / plain[1] > 3.0                            # the predictor's error: second order in h
+        assert corrected[0] / corrected[1] > 2.0 * plain[0] / plain[1]   # the corrected one's: higher order
+    finally:
+        model.linearization_radius = radius
+
+
+def test_augmented_lagrangian_removes_the_penalty_penetration_and_the_state_carries_the_multipliers(blocks):
+    """Uzawa updates at fixed poses: the penetration falls at least geometrically (a penalty stiffer than the
+    tissue: the factor of each update is below 1/2) to far below the penalty's, the contact force converges
+    geometrically to its penetration-free value, and the multipliers are part of the tissue state (saved, restored,
+    reset)."""
+    model, P = blocks
+    model.reset_state()
+    with pytest.raises(InputError, match="no stored solution"):
+        model.update_multipliers()
+    try:
+        pen, force, reported = [], [], []
+        for k in range(5):
+            r = model.evaluate(P, jacobian=False)
+            assert k == 0 or r.iterations == 0         # the update re-equilibrated the tissue at these poses
+            pen.append(model.max_penetration())
+            reported.append(r.pairs["tf_contact"].max_penetration)
+            force.append(float(np.linalg.norm(r.W[TIB][3:])))
+            assert model.update_multipliers() > 0
+        print(f"\nAL: penetration {pen} m, force {force} N")
+        np.testing.assert_allclose(pen, reported, rtol=1e-12)
+        assert pen[0] > 1e-5
+        ratios = np.array(pen[1:]) / np.array(pen[:-1])
+        assert np.all(ratios < 0.5) and pen[-1] < 0.01 * pen[0]
+        steps = np.abs(np.diff(force))
+        assert np.all(steps[1:] < 0.5 * steps[:-1]) and steps[-1] < 0.05 * abs(force[-1] - force[0])
+        # at a fixed overlap, the penalty's compliance was in series with the tissue's: without it, more force
+        assert force[-1] > 1.2 * force[0]
+        model.evaluate(P, jacobian=False)                              # solved with the last multipliers
+        lam = model.multipliers
+        assert lam.shape == (model.n_multipliers,) and lam.max() > 0.0 and lam.min() >= 0.0
+        saved = model.get_state()
+        assert saved.size == model.state_size
+        model.reset_state()
+        assert not np.any(model.multipliers)
+        model.set_state(saved)
+        np.testing.assert_array_equal(model.multipliers, lam)
+        again = model.evaluate(P, jacobian=False)
+        assert again.iterations == 0                                   # restored u, poses and multipliers
+        bad = saved.copy()
+        bad[-1] = -1.0
+        with pytest.raises(InputError, match="multipliers"):
+            model.set_state(bad)
+        model.set_state(saved[:model.n + 12 * 5])                      # without multipliers: zero
+        assert not np.any(model.multipliers)
+    finally:
+        model.reset_state()

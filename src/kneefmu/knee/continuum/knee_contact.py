@@ -19,7 +19,10 @@ Potential and equilibrium
 Π(ξ, u) = Σ_parts W_p(u_p) + Σ_pairs Φ_c(x_slave, x_master): W_p the hyperelastic strain energies
 (:class:`~kneefmu.knee.continuum.solid.SolidBody`), Φ_c frictionless node-to-surface penalty potentials
 (:class:`~kneefmu.knee.continuum.fe_contact.NodeToSurfaceContact`, slave nodes against master triangles, penalty
-ε in Pa/m, multipliers 0). For given poses the tissue equilibrium ∂Π/∂u = 0 (free dofs) is solved by Newton
+ε in Pa/m, augmented-Lagrangian multipliers λ ≥ 0 per slave node, held fixed within a solve: the tissue state;
+:meth:`ContinuumContact.update_multipliers` makes the Uzawa step λ ← ⟨λ − ε g⟩ at the stored solution and
+:meth:`ContinuumContact.max_penetration` measures what is left, for the caller's outer loop). For given poses
+the tissue equilibrium ∂Π/∂u = 0 (free dofs) is solved by Newton
 (:meth:`ContinuumContact.equilibrium`): converged when ‖∂Π/∂u‖₂ <= ``force_tol`` (N) and the last increment
 <= ``increment_tol`` (m); an Armijo backtracking line search on Π. Directions (the residual and Π are always
 exact, so they change the path, never the solution): the exact Newton direction and the *projected* one, whose
@@ -71,6 +74,21 @@ sides), where, with f_i = ∂Φ/∂x_i, H = ∂²Φ/∂x² and y_i = x_i − t_b
 The active set and the projected master features are frozen within one evaluation (as in fe_contact), so the
 tangent is exact away from contact onset and face switches.
 
+Joint Newton (inexact evaluations)
+----------------------------------
+An outer (rigid-body) Newton that asks for the wrench to within a tolerance τ above :attr:`ContinuumContact.force_tol`
+(its trial points, :mod:`kneefmu.knee.rigid_ef.solver`'s forcing term) does not need the tissue at equilibrium: the
+tissue is solved only until its free residual r_u is below max(τ, ``linearization_radius``) (from the tangent
+predictor that is usually at once), and the factorisation of Π_uu that the condensation makes anyway also gives the
+tissue's Newton correction δu = −Π_uu⁻¹ r_u. The wrench returned is that of the linearised equilibrium,
+W̃ = −(Π_ξ + Π_ξu δu), and u + δu is stored as the next start. The rigid step the outer Newton then takes from the
+condensed tangent, with the predictor u + δu + (∂u/∂ξ) Δξ, is the Newton step of the joint system of rigid and
+tissue unknowns by block elimination, so the outer iteration is Newton on all unknowns at one factorisation per
+evaluation. W̃ differs from the equilibrium wrench by second-order terms in r_u; a converged outer iterate is
+re-assembled at the tissue's own tolerance (a full equilibrium, no correction) before it is accepted, so the answer
+is the same as with every evaluation solved to equilibrium. A correction larger than ``max_step`` or one that inverts
+an element is not taken: that evaluation is solved to τ instead.
+
 Per pair (:class:`PairReport`): the contact force on the slave (N, femur frame), its moment about the femur origin
 (Σ x_s × F_i, N·m), the contact area (m²), peak and mean pressure (Pa), centre of pressure (m) and the nodal
 pressures; per part (:class:`BondedReaction`): the bonded-node reactions (N) and their wrench about t_b.
@@ -107,6 +125,13 @@ REVERSE_SUFFIX = "/reverse"
 PREDICTOR_HALVINGS = 3
 #: the allowed :attr:`ContactPairSpec.passes`
 PASSES = ("forward", "both", "reverse")
+#: an inexact evaluation (a tolerance above :attr:`ContinuumContact.force_tol`, with the tangent) solves the tissue only
+#: to within this free residual (N) or its tolerance, whichever is larger, and removes the rest to first order with the
+#: condensation's own factorisation (the joint Newton step of rigid and tissue unknowns, module docstring). Off (0) by
+#: default: on the loaded knee the exact tissue tangent is indefinite (the faceted contact's geometric terms at
+#: contact pressures of several times the cartilage's shear modulus; lowest eigenvalues −1188 and −19 N/m), so its
+#: Newton correction is no correction there (residual 0.88 N → 410 N): cold knee solve 237 s with it, 144–184 s without
+LINEARIZATION_RADIUS = 0.0
 
 _log = logging.getLogger("kneefmu.knee.continuum")
 
@@ -124,9 +149,14 @@ KNEE_PAIRS: dict[str, tuple[str, str, str, str]] = {
 def default_penalty(E: float = CARTILAGE.E, thickness: float = 2.0e-3, factor: float = 3.0) -> float:
     """Penalty ε (Pa/m) ``factor`` times the foundation stiffness E / h of a layer of modulus ``E`` (Pa) and
     thickness ``thickness`` (m): 7.5e9 Pa/m for 5 MPa cartilage of 2 mm (penetration p / ε, 0.13 mm per MPa).
-    On the coarse tibiofemoral case a factor 10 needs ~7x the Newton iterations (more active-set and projection
-    switches between iterations), hence the moderate default."""
+    The knee uses :data:`KNEE_PENALTY_FACTOR` (30): at 3 its penetration was half the cartilage's thickness."""
     return float(factor * E / thickness)
+
+
+#: the knee's penalty in multiples of the stiffness E / h of a 2 mm cartilage layer (:func:`default_penalty`): at 3
+#: the loaded test knee penetrated 1.23 mm (half the two layers' thickness), at 30 0.27 mm, for 98 instead of 70 tissue
+#: Newton iterations of its cold solve (docs/continuum.md, "Penalty and augmented Lagrangian")
+KNEE_PENALTY_FACTOR = 30.0
 
 
 @dataclass
@@ -361,7 +391,7 @@ class ContinuumContact:
                  increment_tol: float = 1e-10, max_iterations: int = 20, min_alpha: float = 1.0 / 64.0,
                  min_path_step: float = 1.0 / 256.0, linear_solver: LinearSolver = sparse_direct_solve,
                  cold_guess: bool = True, max_step: float = 1e-3, newton_switch: float = 1.0,
-                 anderson_depth: int = 3):
+                 anderson_depth: int = 3, linearization_radius: float = LINEARIZATION_RADIUS):
         self.parts = list(parts)
         names = [p.name for p in self.parts]
         if len(set(names)) != len(names) or not names:
@@ -412,6 +442,12 @@ class ContinuumContact:
         self.cold_guess = bool(cold_guess)
         self.max_step, self.newton_switch = float(max_step), float(newton_switch)
         self.anderson_depth = int(anderson_depth)
+        #: the free residual (N) to which an inexact evaluation solves the tissue (:data:`LINEARIZATION_RADIUS`;
+        #: 0 = solve every evaluation to its tolerance, the wrench uncorrected)
+        self.linearization_radius = float(linearization_radius)
+        if not (np.isfinite(self.linearization_radius) and self.linearization_radius >= 0.0):
+            raise InputError(f"linearization_radius = {linearization_radius}", column="linearization_radius",
+                             allowed=">= 0 N")
         for name, v in (("force_tol", self.force_tol), ("increment_tol", self.increment_tol),
                         ("max_step", self.max_step), ("min_alpha", self.min_alpha),
                         ("min_path_step", self.min_path_step)):
@@ -422,7 +458,7 @@ class ContinuumContact:
         self.lm_start, self.lm_max = 1e-4, 1e2
         #: counters since construction: Newton iterations, regularised (LM) iterations, failed continuation steps
         self.stats = {"iterations": 0, "lm": 0, "cutbacks": 0, "projected": 0, "guess": 0, "guess_failed": 0,
-                      "predicted": 0, "predictor_failed": 0, "anderson": 0}
+                      "predicted": 0, "predictor_failed": 0, "anderson": 0, "linearized": 0}
         #: free-residual norms (N) of the iterates of the last equilibrium solve
         self.history: list[float] = []
         #: (line-search step, LM shift) of the iterations of the last equilibrium solve
@@ -441,53 +477,122 @@ class ContinuumContact:
 
     # ------------------------------------------------------------------------------------------------------ state
     @property
+    def n_multipliers(self) -> int:
+        """The number of augmented-Lagrangian multipliers: one per slave node of every pass."""
+        return int(sum(pr.contact.n_slave for pr in self.pairs))
+
+    @property
     def state_size(self) -> int:
-        """Length of :meth:`get_state`: the n displacements and 12 pose numbers (R row-major, t) per group."""
-        return self.n + 12 * N_GROUPS
+        """Length of :meth:`get_state`: the n displacements, 12 pose numbers (R row-major, t) per group and the
+        :attr:`n_multipliers` contact multipliers (Pa)."""
+        return self.n + 12 * N_GROUPS + self.n_multipliers
 
     @property
     def u(self) -> np.ndarray:
         """The stored (last converged) displacements, global vector (copy)."""
         return self._u.copy()
 
+    @property
+    def multipliers(self) -> np.ndarray:
+        """The contact multipliers λ (Pa) of every pass's slave nodes, the passes in order (copy)."""
+        return np.concatenate([pr.contact.multipliers for pr in self.pairs])
+
     def get_state(self) -> np.ndarray:
         """The warm start: [u (n), then per group of GROUPS the pose of the stored solution (R.ravel(), t), NaN
-        where unknown], a copy."""
+        where unknown, then the multipliers], a copy."""
         poses = np.full((N_GROUPS, 12), np.nan)
         if self._poses_prev is not None:
             for g, (R, t) in self._poses_prev.items():
                 poses[g] = np.r_[R.ravel(), t]
-        return np.concatenate([self._u, poses.ravel()])
+        return np.concatenate([self._u, poses.ravel(), self.multipliers])
 
     def set_state(self, state: np.ndarray | bytes) -> None:
-        """Restore the warm start from :meth:`get_state` (array), :meth:`state_bytes` (bytes) or a bare u (n)."""
+        """Restore the warm start from :meth:`get_state` (array), :meth:`state_bytes` (bytes), or without the
+        multipliers (they are then 0) or a bare u (n)."""
         if isinstance(state, (bytes, bytearray, memoryview)):
             arr = np.frombuffer(bytes(state), dtype="<f8").astype(float)
         else:
             arr = np.asarray(state, dtype=float).ravel().copy()
-        if arr.shape not in ((self.n,), (self.state_size,)) or not np.all(np.isfinite(arr[:self.n])):
+        with_poses = self.n + 12 * N_GROUPS
+        if arr.shape not in ((self.n,), (with_poses,), (self.state_size,)) or not np.all(np.isfinite(arr[:self.n])):
             raise InputError(f"state of {arr.size} values", column="state",
-                             allowed=f"{self.state_size} (or {self.n}) values, finite displacements")
+                             allowed=f"{self.state_size} (or {with_poses} or {self.n}) values, finite displacements")
         u = arr[:self.n].copy()
         if np.any(u[self.fixed] != 0.0):
             raise InputError("state with non-zero bonded / rigid displacements", column="state",
                              allowed="u = 0 on the fixed dofs")
+        lam = arr[with_poses:] if arr.size == self.state_size else np.zeros(self.n_multipliers)
+        if not (np.all(np.isfinite(lam)) and np.all(lam >= 0.0)):
+            raise InputError("state with negative or non-finite contact multipliers", column="state",
+                             allowed="multipliers >= 0 Pa")
         poses = None
-        if arr.size == self.state_size:
-            q = arr[self.n:].reshape(N_GROUPS, 12)
+        if arr.size >= with_poses:
+            q = arr[self.n:with_poses].reshape(N_GROUPS, 12)
             if all(np.all(np.isfinite(q[g])) for g in self.groups_used):
                 poses = {g: _pose((q[g, :9].reshape(3, 3), q[g, 9:]), GROUPS[g]) for g in self.groups_used}
         self._u, self._poses_prev, self._sensitivity = u, poses, None
+        self._set_multipliers(lam)
+
+    def _set_multipliers(self, lam: np.ndarray) -> None:
+        k = 0
+        for pr in self.pairs:
+            pr.contact.multipliers = np.asarray(lam[k:k + pr.contact.n_slave], dtype=float).copy()
+            k += pr.contact.n_slave
 
     def state_bytes(self) -> bytes:
         """:meth:`get_state` as little-endian float64 bytes."""
         return self.get_state().astype("<f8").tobytes()
 
     def reset_state(self) -> None:
-        """Forget the warm start (the next solve starts from u = 0 along the cold path)."""
+        """Forget the warm start and the multipliers (the next solve starts from u = 0 along the cold path, as a
+        pure penalty contact)."""
         self._u = np.zeros(self.n)
         self._poses_prev = None
         self._sensitivity = None
+        self._set_multipliers(np.zeros(self.n_multipliers))
+
+    # ---------------------------------------------------------------------------------------- augmented Lagrangian
+    def max_penetration(self) -> float:
+        """The largest penetration ⟨−g⟩ (m) of any pass's slave nodes at the stored solution (0 without one)."""
+        if self._poses_prev is None:
+            return 0.0
+        return max((float(pr.contact.max_penetration(*self._positions(pr, self._poses_prev, self._u)))
+                    for pr in self.pairs), default=0.0)
+
+    def update_multipliers(self) -> int:
+        """Uzawa step λ ← ⟨λ − ε g⟩ of every pass at the stored solution (its contact pressures), and the tissue
+        equilibrium at the stored poses with the new multipliers, stored. At a fixed u the update doubles the trial
+        pressure of every penetrating node, so that equilibrium is followed by continuation in the multipliers
+        (λ_old → λ_new, adaptive steps as :meth:`_path`). Returns the tissue Newton iterations. InputError without a
+        stored solution; ConvergenceError (multipliers and state unchanged) when the continuation stalls."""
+        if self._poses_prev is None:
+            raise InputError("no stored solution to update the contact multipliers at", column="state",
+                             allowed="a solved state")
+        P = self._poses_prev
+        lam0 = self.multipliers
+        for pr in self.pairs:
+            pr.contact.update_multipliers(*self._positions(pr, P, self._u))
+        lam1 = self.multipliers
+        s, step, u, its = 0.0, 1.0, self._u.copy(), 0
+        self.history, self.steps = [], []
+        while s < 1.0:
+            s_new = min(1.0, s + step)
+            self._set_multipliers(lam0 + s_new * (lam1 - lam0))
+            try:
+                u, k, _ = self._newton(P, None, u)
+            except (_Failed, InadmissibleStateError) as fail:
+                self.stats["cutbacks"] += 1
+                step /= 2.0
+                if step < self.min_path_step:
+                    self._set_multipliers(lam0)
+                    residual = fail.residual if isinstance(fail, _Failed) else float("nan")
+                    raise ConvergenceError(f"tissue equilibrium after a multiplier update: continuation stalled at "
+                                           f"s = {s:.4g}: {fail}", residual=residual, details={"s": s}) from None
+                continue
+            s, its = s_new, its + k
+            step = min(2.0 * step, 1.0)
+        self._u, self._sensitivity, self._solid_cache = u, None, None
+        return its
 
     # --------------------------------------------------------------------------------------------------- assembly
     def _poses(self, poses: Mapping) -> dict[int, tuple[np.ndarray, np.ndarray]]:
@@ -962,24 +1067,36 @@ class ContinuumContact:
         self._u, self._poses_prev = u.copy(), P
         return u, its, r
 
-    def _condense(self, K: sp.spmatrix, Hxx: np.ndarray, Hxu: np.ndarray, grad: np.ndarray) -> np.ndarray:
+    def _condense(self, K: sp.spmatrix, Hxx: np.ndarray, Hxu: np.ndarray, grad: np.ndarray, *,
+                  correct: bool = False) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """The Schur complement Π_ξ'ξ − Π_ξu Π_uu⁻¹ Π_uξ (30, 30) at the stored solution (K = Π_uu, all dofs; one
-        sparse factorisation); keeps ∂u/∂ξ = −Π_uu⁻¹ Π_uξ as the next warm start's tangent predictor."""
+        sparse factorisation); keeps ∂u/∂ξ = −Π_uu⁻¹ Π_uξ as the next warm start's tangent predictor. With
+        ``correct`` also, by the same factorisation, the tissue's Newton correction δu = −Π_uu⁻¹ ∂Π/∂u (free dofs)
+        and the change of ∂Π/∂ξ it makes to first order, Π_ξu δu (30): returns (S, δu_free, Π_ξu δu), else
+        (S, None, None)."""
         S = Hxx.copy()
         cols = np.flatnonzero(np.any(Hxu[:, self.free] != 0.0, axis=1))
         if not cols.size:
-            return S
+            return S, None, None
         try:
             lu_solve = sparse_factorize(sp.csc_matrix(K[self.free][:, self.free]))
         except RuntimeError as exc:
             raise ConvergenceError(f"condensation: the tissue stiffness is singular ({exc})",
                                    residual=float(np.linalg.norm(grad[self.free]))) from None
         B = Hxu[cols][:, self.free]
-        X = lu_solve(np.ascontiguousarray(B.T))
+        rhs = np.column_stack([B.T, -grad[self.free]]) if correct else B.T
+        X = lu_solve(np.ascontiguousarray(rhs))
+        du = None
+        if correct:
+            X, du = X[:, :-1], X[:, -1].copy()
         S[np.ix_(cols, cols)] -= B @ X
         if self._poses_prev is not None:
             self._sensitivity = (self._poses_prev, cols, -X)
-        return S
+        if du is None:
+            return S, None, None
+        dg = np.zeros(len(Hxx))
+        dg[cols] = B @ du
+        return S, du, dg
 
     def _ensure_sensitivity(self) -> None:
         """The tangent predictor of the stored solution when it has none (a restored state): one condensation."""
@@ -1044,20 +1161,26 @@ class ContinuumContact:
                  force_tol: float | None = None) -> ContinuumContactResult:
         """Equilibrium u at ``poses`` (body -> pose in femur_distal_r; residual tolerance ``force_tol``, see
         :meth:`equilibrium`), the contact wrench on every group, its condensed tangent (``jacobian``) and the pair /
-        reaction outputs (module docstring)."""
+        reaction outputs (module docstring). An inexact evaluation with the tangent (``force_tol`` above
+        :attr:`force_tol`) solves the tissue to within :attr:`linearization_radius` only and returns the wrench of
+        the linearised equilibrium (module docstring, "Joint Newton"); the outputs are those of the solved u."""
         t0 = time.perf_counter()
-        u, iterations, _ = self.equilibrium(poses, warm_start=warm_start, force_tol=force_tol)
+        linearize = (jacobian and force_tol is not None and force_tol > self.force_tol
+                     and self.linearization_radius > 0.0)
+        tol = max(float(force_tol), self.linearization_radius) if linearize and force_tol is not None else force_tol
+        u, iterations, rnorm = self.equilibrium(poses, warm_start=warm_start, force_tol=tol)
         P = self._poses(poses)
         t1 = time.perf_counter()
-        energy, gc, Kc, rig = self._contact(P, u, rigid=True)
-        assert rig is not None
-        gxi, Hxx, Hxu = rig
-        W = -gxi.reshape(N_GROUPS, 6)
-        e, g, Ks = self._solid_terms(u, 2 if jacobian else 1)
-        energy, grad, K = energy + e, gc + g, Kc + Ks
-        dW = None
-        if jacobian:
-            dW = -self._condense(K, Hxx, Hxu, grad)
+        energy, grad, W, dW, du, dg = self._condensed(P, u, jacobian, linearize)
+        if du is not None and not self._take_correction(u, du):
+            dg = None
+            if force_tol is not None and rnorm > force_tol:
+                # no admissible first-order correction here: the tissue solved to the tolerance asked, condensed again
+                u, more, rnorm = self.equilibrium(poses, warm_start=True, force_tol=force_tol)
+                iterations += more
+                energy, grad, W, dW, du, dg = self._condensed(P, u, jacobian, False)
+        if dg is not None:
+            W = W - dg.reshape(N_GROUPS, 6)
         t2 = time.perf_counter()
         pairs = {name: self._pair_report(name, fwd, rev, P, u) for name, (fwd, rev) in self.passes.items()}
         reactions = {}
@@ -1076,30 +1199,63 @@ class ContinuumContact:
                                       reactions, iterations, residual, energy,
                                       {"solve": t1 - t0, "condensation": t2 - t1, "outputs": t3 - t2})
 
+    def _condensed(self, P, u: np.ndarray, jacobian: bool, correct: bool):
+        """At the tissue state u: (Π, ∂Π/∂u, the wrenches W (N_GROUPS, 6) at fixed u, the condensed tangent dW/dξ or
+        None, and with ``correct`` the tissue's Newton correction δu_free and Π_ξu δu (else None, None))."""
+        energy, gc, Kc, rig = self._contact(P, u, rigid=True)
+        assert rig is not None
+        gxi, Hxx, Hxu = rig
+        W = -gxi.reshape(N_GROUPS, 6)
+        e, g, Ks = self._solid_terms(u, 2 if jacobian else 1)
+        energy, grad = energy + e, gc + g
+        if not jacobian:
+            return energy, grad, W, None, None, None
+        S, du, dg = self._condense(Kc + Ks, Hxx, Hxu, grad, correct=correct)
+        return energy, grad, W, -S, du, dg
 
-def _passes(slave_rigid: bool, master_rigid: bool) -> str:
+    def _take_correction(self, u: np.ndarray, du: np.ndarray) -> bool:
+        """Store u + δu (the linearised equilibrium: the next solve's start) when δu is within :attr:`max_step` and
+        inverts no element; else False (nothing stored changes)."""
+        if not (np.all(np.isfinite(du)) and float(np.max(np.abs(du), initial=0.0)) <= self.max_step):
+            return False
+        v = u.copy()
+        v[self.free] += du
+        try:
+            self._solid_terms(v, 0)
+        except InadmissibleStateError:
+            return False
+        self._u = v
+        self.stats["linearized"] += 1
+        return True
+
+
+def _passes(slave_rigid: bool, master_rigid: bool, deformable: str = "both") -> str:
     """The passes of a pair (:attr:`ContactPairSpec.passes`): the deformable side carries the nodes; two
-    deformable sides both."""
+    deformable sides ``deformable`` ("both", or "forward": the .osim slave's nodes on the master's faces only)."""
     if slave_rigid and master_rigid:
         raise InputError("a contact pair of two rigid parts", column="pairs", allowed="at least one deformable part")
-    return "forward" if slave_rigid or master_rigid else "both"
+    if deformable not in ("both", "forward"):
+        raise InputError(f"deformable_passes {deformable!r}", column="deformable_passes", allowed="both, forward")
+    return "forward" if slave_rigid or master_rigid else deformable
 
 
 def knee_continuum_contact(pairs: Sequence[str] = ("tf_contact",), *, resolution: str | Resolution = "coarse",
                            penalty: float | None = None, cartilage: MaterialField | NeoHookean = CARTILAGE,
                            meniscus: MaterialField | NeoHookean = MENISCUS, rigid_menisci: bool = True,
-                           osim=None, geometry_dir=None, **options) -> ContinuumContact:
+                           osim=None, geometry_dir=None, deformable_passes: str = "both",
+                           **options) -> ContinuumContact:
     """The knee's continuum contact for the named .osim ``pairs`` (:data:`KNEE_PAIRS`) on the shipped (or given)
     model's volume meshes at ``resolution``; only the parts those pairs need are built. ``penalty`` (Pa/m) defaults
     to :func:`default_penalty`; menisci are rigid unless ``rigid_menisci`` is false; the passes of a pair follow
-    :func:`_passes` (:attr:`ContactPairSpec.passes`); ``options`` go to :class:`ContinuumContact`."""
+    :func:`_passes` (:attr:`ContactPairSpec.passes`; ``deformable_passes`` for two deformable parts); ``options`` go
+    to :class:`ContinuumContact`."""
     from kneefmu.knee.continuum.meniscus_mesh import meniscus_mesh
     from kneefmu.knee.continuum.volume_mesh import cartilage_mesh
 
     unknown = [p for p in pairs if p not in KNEE_PAIRS]
     if unknown or not pairs:
         raise InputError(f"contact pairs {list(pairs)}", column="pairs", allowed=", ".join(KNEE_PAIRS))
-    eps = default_penalty() if penalty is None else float(penalty)
+    eps = default_penalty(factor=KNEE_PENALTY_FACTOR) if penalty is None else float(penalty)
     need = []
     for p in pairs:
         for g in (KNEE_PAIRS[p][0], KNEE_PAIRS[p][2]):
@@ -1116,5 +1272,6 @@ def knee_continuum_contact(pairs: Sequence[str] = ("tf_contact",), *, resolution
                                         cartilage))
     rigid = {pt.name for pt in parts if pt.rigid}
     specs = [ContactPairSpec(p, KNEE_PAIRS[p][0], KNEE_PAIRS[p][1], KNEE_PAIRS[p][2], KNEE_PAIRS[p][3], eps,
-                             passes=_passes(KNEE_PAIRS[p][0] in rigid, KNEE_PAIRS[p][2] in rigid)) for p in pairs]
+                             passes=_passes(KNEE_PAIRS[p][0] in rigid, KNEE_PAIRS[p][2] in rigid, deformable_passes))
+             for p in pairs]
     return ContinuumContact(parts, specs, **options)

@@ -42,6 +42,10 @@ __all__ = ["SolidBody", "InvertedElementError", "wedge_quadrature", "ELEMENTS"]
 ELEMENTS = {MeshTet1: (ElementTetP1, 1), MeshWedge1: (ElementWedge1, None), MeshHex1: (ElementHex1, 2)}
 
 
+#: the independent index pairs (J, I) of a symmetric 3 x 3 tensor (Voigt order) for the element tangents
+_VOIGT = ((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (0, 2))
+
+
 class InvertedElementError(InadmissibleStateError):
     """J = det F <= 0 at a quadrature point; ``details['elements']`` lists the elements, ``details['min_J']``."""
 
@@ -213,13 +217,30 @@ class SolidBody:
 
     @staticmethod
     def _element_matrices(F, S, A, G, dV) -> np.ndarray:
-        """(n_elements, 3 n_basis, 3 n_basis) element tangents: material part Wᵀ A W with W_(a,i),(J,I) = F_iJ G_aI,
-        geometric part (G S Gᵀ)_ab δ_ik; summed over the quadrature points with dV."""
+        """(n_elements, 3 n_basis, 3 n_basis) element tangents, summed over the quadrature points with dV: material
+        part Bᵀ D B in Voigt form (A's minor symmetries, A = 2 ∂S/∂C: the strain variation δE_(JI) of node a,
+        component i is B_(ai),(JI) = sym(F_iJ G_aI), D = A on the 6 independent index pairs), geometric part
+        (G S Gᵀ)_ab δ_ik. The quadrature points are stacked into one batched matrix product per element."""
         nb, _, ne, nq = G.shape
-        W = np.einsum("iJeq,aIeq->eqaiJI", F, G).reshape(ne, nq, 3 * nb, 9)
-        Am = np.moveaxis(A.reshape(9, 9, ne, nq), (0, 1), (2, 3))
-        Km = np.einsum("eqrs,eq->ers", W @ Am @ np.swapaxes(W, 2, 3), dV)
-        Kg = np.einsum("aIeq,IJeq,bJeq,eq->eab", G, S, G, dV, optimize=True)
+        Fe = np.moveaxis(F, (2, 3), (0, 1))                        # (ne, nq, 3 i, 3 J)
+        Ge = np.moveaxis(G, (2, 3), (0, 1))                        # (ne, nq, nb a, 3 I)
+        B = np.empty((ne, nq, nb, 3, 6))
+        D = np.empty((ne, nq, 6, 6))
+        A4 = A.reshape(3, 3, 3, 3, ne, nq)
+        for v, (J, I) in enumerate(_VOIGT):
+            b = Ge[:, :, :, None, I] * Fe[:, :, None, :, J]
+            if J != I:
+                b = b + Ge[:, :, :, None, J] * Fe[:, :, None, :, I]
+            B[..., v] = b
+            for w, (c, d) in enumerate(_VOIGT):
+                D[:, :, v, w] = A4[J, I, c, d]
+        D *= dV[:, :, None, None]
+        B = B.reshape(ne, nq, 3 * nb, 6)
+        M = B @ D                                                  # (ne, nq, 3 nb, 6)
+        Km = np.swapaxes(M, 1, 2).reshape(ne, 3 * nb, 6 * nq) @ np.swapaxes(B, 2, 3).reshape(ne, 6 * nq, 3 * nb)
+        GS = Ge @ (np.moveaxis(S, (2, 3), (0, 1)) * dV[:, :, None, None])
+        Kg = np.swapaxes(GS, 1, 2).reshape(ne, nb, 3 * nq) @ np.swapaxes(Ge, 1, 2).reshape(ne, nb, 3 * nq).transpose(
+            0, 2, 1)
         K = Km.reshape(ne, nb, 3, nb, 3)
         K += Kg[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]
         K = K.reshape(ne, 3 * nb, 3 * nb)

@@ -29,13 +29,15 @@ from __future__ import annotations
 
 import base64
 import json
+import logging
+import time
 from collections.abc import Mapping
 from dataclasses import replace
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from kneefmu.errors import InputError
+from kneefmu.errors import ConvergenceError, InputError
 from kneefmu.geometry.transforms import Transform
 from kneefmu.knee.continuum.knee_contact import ContinuumContact, knee_continuum_contact
 from kneefmu.knee.interface import KneeLoadSet, KneeOutputs, SolveOptions
@@ -46,12 +48,21 @@ from kneefmu.vocabulary import PAIR_KEYS, TF_PAIR, TF_SPLIT
 
 __all__ = ["IsotropicContinuumKnee", "KneeContinuumContact", "encode_fe_state", "decode_fe_state"]
 
+_log = logging.getLogger("kneefmu.knee.continuum")
+
 _STATE_TAG = "kneefmu-fe-knee-state-1"
 #: tissue equilibrium of every contact evaluation: 2-norm of the free nodal residual (N) and last increment (m). The
 #: free nodes' imbalance reaches the bones about one to one, so it changes the condensed contact wrench by about
 #: this much: ten times below the rigid-body force tolerance (SolveOptions.force_tolerance, 1e-3 N)
 TISSUE_FORCE_TOLERANCE = 1e-4
 TISSUE_INCREMENT_TOLERANCE = 1e-7
+#: augmented Lagrangian (opt-in): with a tolerance (m), a knee solve is converged only when no slave node of any pair
+#: penetrates its master by more than it; Uzawa updates of the multipliers, each followed by a warm knee solve, at most
+#: MAX_MULTIPLIER_UPDATES, then a ConvergenceError with the penetration. None (the default): no updates, the
+#: penalty's penetration stays in the answer (docs/continuum.md, "Penalty and augmented Lagrangian": the loaded test
+#: knee penetrates 0.27 mm at the default penalty; one update's tissue re-solve took > 25 iterations and minutes)
+PENETRATION_TOLERANCE: float | None = None
+MAX_MULTIPLIER_UPDATES = 8
 
 
 class KneeContinuumContact:
@@ -140,6 +151,9 @@ class IsotropicContinuumKnee(ElasticFoundationKnee):
     #: ef solution, 6 after +1 deg flexion); the ef limit of 8 sent such solves into a continuation of many more
     #: (each contact evaluation is a tissue solve): seen in the first stance-phase run
     warm_direct_max_iter = 25
+    #: the augmented-Lagrangian loop's penetration tolerance (m) and its number of multiplier updates
+    penetration_tolerance: float | None = PENETRATION_TOLERANCE
+    max_multiplier_updates = MAX_MULTIPLIER_UPDATES
 
     def __init__(self, model: KneeMechanics | None = None, *, resolution: str = "coarse", tol_force: float = 1e-3,
                  tol_moment: float = 1e-4, max_iterations: int = 40):
@@ -174,7 +188,36 @@ class IsotropicContinuumKnee(ElasticFoundationKnee):
             if options.free_rotations:
                 pose["knee_add_r"], pose["knee_rot_r"] = predicted.rotations
         out = super().solve(pose, loads, replace(options, start=rigid))
+        out = self._augmented_lagrangian(pose, loads, options, out)
         return replace(out, state=encode_fe_state(out.state, self.tissue.get_state()))
+
+    def _augmented_lagrangian(self, pose: Mapping[str, float], loads: KneeLoadSet, options: SolveOptions,
+                              out: KneeOutputs) -> KneeOutputs:
+        """Uzawa loop on the contact multipliers (:data:`PENETRATION_TOLERANCE`; none without a tolerance): while a
+        slave node penetrates more than :attr:`penetration_tolerance`, λ ← ⟨λ − ε g⟩ (the tissue re-equilibrated at
+        the solved poses) and the knee is solved again from its solution.
+        ``out``: the converged solve with the current multipliers; returns the last solve's outputs (with the
+        updates' Newton iterations and time added) or raises ConvergenceError with the penetration."""
+        if self.penetration_tolerance is None:
+            return out
+        iterations, solve_time = out.iterations, out.solve_time
+        for update in range(self.max_multiplier_updates + 1):
+            penetration = self.tissue.max_penetration()
+            _log.debug("augmented Lagrangian: penetration %.4g mm after %d updates", 1e3 * penetration, update)
+            if penetration <= self.penetration_tolerance:
+                return replace(out, iterations=iterations, solve_time=solve_time)
+            if update == self.max_multiplier_updates:
+                break
+            t0 = time.perf_counter()
+            its = self.tissue.update_multipliers()
+            _log.debug("augmented Lagrangian: update %d, tissue re-equilibrated in %d iterations, %.1f s", update + 1,
+                       its, time.perf_counter() - t0)
+            out = ElasticFoundationKnee.solve(self, pose, loads, replace(options, start=out.state, from_latest=False))
+            iterations, solve_time = iterations + out.iterations, solve_time + out.solve_time
+        raise ConvergenceError(
+            f"continuum knee: a contact node still penetrates {1e3 * penetration:.4g} mm after "
+            f"{self.max_multiplier_updates} multiplier updates (tolerance {1e3 * self.penetration_tolerance:.4g} mm)",
+            residual=penetration, details={"penetration": penetration, "updates": self.max_multiplier_updates})
 
     def _ef_predictor(self, pose: Mapping[str, float], loads: KneeLoadSet, options: SolveOptions) -> KneeOutputs:
         """The same solve with the elastic-foundation contact (the ``ef`` knee on this knee's mechanics)."""

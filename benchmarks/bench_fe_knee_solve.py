@@ -9,7 +9,8 @@ Case: the loaded knee of tests/knee_cases.py (POSE, FORCES, EXTERNAL: knee flexi
   with all muscle forces x1.1.
 
 Per solve: wall time, outer (rigid-body) Newton iterations, contact assemblies, tissue Newton iterations, the
-tibiofemoral contact force and the largest residuals. Run: python benchmarks/bench_fe_knee_solve.py
+tibiofemoral contact force, area and nodal peak pressure, the continuum contact's largest penetration and the largest
+residuals. Run: python benchmarks/bench_fe_knee_solve.py
 """
 
 from __future__ import annotations
@@ -50,14 +51,17 @@ def run(knee, counter=None) -> None:
         if counter is not None:
             extra = (f" {counter['assemblies'] - before.get('assemblies', 0):>10d}"
                      f" {counter['tissue'] - before.get('tissue', 0):>10d}")
+        tissue = getattr(knee, "tissue", None)
+        pen = f"{1e3 * tissue.max_penetration():>7.3f}" if tissue is not None else f"{'-':>7}"
+        tf = out.contact["tf"]
         print(f"{knee.fidelity:>13} {name:>20} {dt:>8.1f} {out.iterations:>6d}{extra or ' ' * 22} "
-              f"{out.contact['tf'].magnitude:>8.1f} {out.residual_force:>9.2e} {out.residual_moment:>9.2e}",
-              flush=True)
+              f"{tf.magnitude:>8.1f} {1e6 * tf.area:>7.0f} {1e-6 * tf.peak_pressure:>6.2f} {pen} "
+              f"{out.residual_force:>9.2e} {out.residual_moment:>9.2e}", flush=True)
 
 
 def main() -> None:
     print(f"{'fidelity':>13} {'solve':>20} {'wall s':>8} {'outer':>6} {'assemblies':>10} {'tissue its':>10} "
-          f"{'F_tf N':>8} {'res N':>9} {'res N.m':>9}")
+          f"{'F_tf N':>8} {'A_tf mm2':>7} {'p_tf MPa':>6} {'pen mm':>7} {'res N':>9} {'res N.m':>9}")
     run(ElasticFoundationKnee())
     fe = IsotropicContinuumKnee()
     counter = {"assemblies": 0, "tissue": 0}

@@ -149,14 +149,15 @@ KNEE_PAIRS: dict[str, tuple[str, str, str, str]] = {
 def default_penalty(E: float = CARTILAGE.E, thickness: float = 2.0e-3, factor: float = 3.0) -> float:
     """Penalty ε (Pa/m) ``factor`` times the foundation stiffness E / h of a layer of modulus ``E`` (Pa) and
     thickness ``thickness`` (m): 7.5e9 Pa/m for 5 MPa cartilage of 2 mm (penetration p / ε, 0.13 mm per MPa).
-    The knee uses :data:`KNEE_PENALTY_FACTOR` (30): at 3 its penetration was half the cartilage's thickness."""
+    The knee uses :data:`KNEE_PENALTY_FACTOR` (its penetration at 3: half the cartilage's thickness)."""
     return float(factor * E / thickness)
 
 
-#: the knee's penalty in multiples of the stiffness E / h of a 2 mm cartilage layer (:func:`default_penalty`): at 3
-#: the loaded test knee penetrated 1.23 mm (half the two layers' thickness), at 30 0.27 mm, for 98 instead of 70 tissue
-#: Newton iterations of its cold solve (docs/continuum.md, "Penalty and augmented Lagrangian")
-KNEE_PENALTY_FACTOR = 30.0
+#: the knee's penalty in multiples of the stiffness E / h of a 2 mm cartilage layer (:func:`default_penalty`). At 3
+#: the loaded test knee penetrates 1.23 mm (half the two layers' thickness), at 30 0.27 mm for 98 instead of 70 tissue
+#: Newton iterations of its cold solve, but a cold tissue solve at a 0.5 mm overlap on the small mesh stalls for
+#: minutes in the cold path (docs/continuum.md, "Penalty and augmented Lagrangian"): 3 until the contact is smooth
+KNEE_PENALTY_FACTOR = 3.0
 
 
 @dataclass

@@ -60,7 +60,7 @@ TISSUE_INCREMENT_TOLERANCE = 1e-7
 #: penetrates its master by more than it; Uzawa updates of the multipliers, each followed by a warm knee solve, at most
 #: MAX_MULTIPLIER_UPDATES, then a ConvergenceError with the penetration. None (the default): no updates, the
 #: penalty's penetration stays in the answer (docs/continuum.md, "Penalty and augmented Lagrangian": the loaded test
-#: knee penetrates 0.27 mm at the default penalty; one update's tissue re-solve took > 25 iterations and minutes)
+#: knee penetrates 1.23 mm at the default penalty; one update's tissue re-solve took > 25 iterations and minutes)
 PENETRATION_TOLERANCE: float | None = None
 MAX_MULTIPLIER_UPDATES = 8
 

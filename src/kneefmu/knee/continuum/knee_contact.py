@@ -1230,26 +1230,22 @@ class ContinuumContact:
         return True
 
 
-def _passes(slave_rigid: bool, master_rigid: bool, deformable: str = "both") -> str:
+def _passes(slave_rigid: bool, master_rigid: bool) -> str:
     """The passes of a pair (:attr:`ContactPairSpec.passes`): the deformable side carries the nodes; two
-    deformable sides ``deformable`` ("both", or "forward": the .osim slave's nodes on the master's faces only)."""
+    deformable sides both."""
     if slave_rigid and master_rigid:
         raise InputError("a contact pair of two rigid parts", column="pairs", allowed="at least one deformable part")
-    if deformable not in ("both", "forward"):
-        raise InputError(f"deformable_passes {deformable!r}", column="deformable_passes", allowed="both, forward")
-    return "forward" if slave_rigid or master_rigid else deformable
+    return "forward" if slave_rigid or master_rigid else "both"
 
 
 def knee_continuum_contact(pairs: Sequence[str] = ("tf_contact",), *, resolution: str | Resolution = "coarse",
                            penalty: float | None = None, cartilage: MaterialField | NeoHookean = CARTILAGE,
                            meniscus: MaterialField | NeoHookean = MENISCUS, rigid_menisci: bool = True,
-                           osim=None, geometry_dir=None, deformable_passes: str = "both",
-                           **options) -> ContinuumContact:
+                           osim=None, geometry_dir=None, **options) -> ContinuumContact:
     """The knee's continuum contact for the named .osim ``pairs`` (:data:`KNEE_PAIRS`) on the shipped (or given)
     model's volume meshes at ``resolution``; only the parts those pairs need are built. ``penalty`` (Pa/m) defaults
     to :func:`default_penalty`; menisci are rigid unless ``rigid_menisci`` is false; the passes of a pair follow
-    :func:`_passes` (:attr:`ContactPairSpec.passes`; ``deformable_passes`` for two deformable parts); ``options`` go
-    to :class:`ContinuumContact`."""
+    :func:`_passes` (:attr:`ContactPairSpec.passes`); ``options`` go to :class:`ContinuumContact`."""
     from kneefmu.knee.continuum.meniscus_mesh import meniscus_mesh
     from kneefmu.knee.continuum.volume_mesh import cartilage_mesh
 
@@ -1273,6 +1269,5 @@ def knee_continuum_contact(pairs: Sequence[str] = ("tf_contact",), *, resolution
                                         cartilage))
     rigid = {pt.name for pt in parts if pt.rigid}
     specs = [ContactPairSpec(p, KNEE_PAIRS[p][0], KNEE_PAIRS[p][1], KNEE_PAIRS[p][2], KNEE_PAIRS[p][3], eps,
-                             passes=_passes(KNEE_PAIRS[p][0] in rigid, KNEE_PAIRS[p][2] in rigid, deformable_passes))
-             for p in pairs]
+                             passes=_passes(KNEE_PAIRS[p][0] in rigid, KNEE_PAIRS[p][2] in rigid)) for p in pairs]
     return ContinuumContact(parts, specs, **options)

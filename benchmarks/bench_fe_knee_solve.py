@@ -60,10 +60,35 @@ def run(knee, counter=None) -> None:
 
 
 def main() -> None:
+    import argparse
+
+    from kneefmu.knee.continuum.knee_contact import KNEE_CONTACT_QUADRATURE, KNEE_PENALTY_FACTOR, default_penalty
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--penalty-factor", type=float, default=KNEE_PENALTY_FACTOR,
+                    help="the penalty in multiples of E/h (default: the knee's)")
+    ap.add_argument("--quadrature", type=int, default=KNEE_CONTACT_QUADRATURE or 0, choices=(0, 1, 3),
+                    help="slave contact points per slave triangle, 0 = the slave nodes (default: the knee's)")
+    ap.add_argument("--penetration-tolerance", type=float, default=None, metavar="MM",
+                    help="the augmented-Lagrangian loop's penetration tolerance in mm (default: off)")
+    ap.add_argument("--linearization-radius", type=float, default=None, metavar="N",
+                    help="the joint Newton's linearisation radius in N (default: the tissue's)")
+    ap.add_argument("--no-ef", action="store_true", help="skip the ef knee's lines")
+    args = ap.parse_args()
+    print(f"penalty {args.penalty_factor:g} E/h, slave points: "
+          f"{args.quadrature or 'nodes'}{' per triangle' if args.quadrature else ''}")
     print(f"{'fidelity':>13} {'solve':>20} {'wall s':>8} {'outer':>6} {'assemblies':>10} {'tissue its':>10} "
           f"{'F_tf N':>8} {'A_tf mm2':>7} {'p_tf MPa':>6} {'pen mm':>7} {'res N':>9} {'res N.m':>9}")
-    run(ElasticFoundationKnee())
-    fe = IsotropicContinuumKnee()
+    if not args.no_ef:
+        run(ElasticFoundationKnee())
+    fe = IsotropicContinuumKnee(penalty=default_penalty(factor=args.penalty_factor),
+                                quadrature=args.quadrature or None)
+    if args.penetration_tolerance is not None:
+        fe.penetration_tolerance = 1e-3 * args.penetration_tolerance
+    if args.linearization_radius is not None:
+        fe.tissue.linearization_radius = args.linearization_radius
+    print(f"augmented Lagrangian tolerance {fe.penetration_tolerance} m, linearisation radius "
+          f"{fe.tissue.linearization_radius} N")
     counter = {"assemblies": 0, "tissue": 0}
     contact = fe.model.condensed_contact
     evaluate = contact.evaluate

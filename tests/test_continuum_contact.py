@@ -24,6 +24,7 @@ from kneefmu.knee.continuum.fe_contact import (
     node_to_surface_term,
     penalty_law,
     rigid_contact_term,
+    surface_quadrature,
     tributary_areas,
 )
 
@@ -398,6 +399,75 @@ def test_node_to_surface_ignores_slaves_outside_the_master_footprint():
     contact = NodeToSurfaceContact(F, np.full(3, 1e-6), EPS)
     rep = contact.report(S, P)
     assert list(rep.active) == [True, False, False]
+
+
+# ----------------------------------------------------------------------------------- point-integrated slave
+@pytest.mark.parametrize("points", [1, 3])
+def test_surface_quadrature_interpolates_and_lumps_to_the_tributary_areas(points):
+    rng = np.random.default_rng(3)
+    S, FS = _grid(4, 3, (0.008, 0.006))
+    S += rng.uniform(-2e-4, 2e-4, S.shape)
+    Q, w = surface_quadrature(S, FS, points)
+    assert Q.shape == (points * len(FS), len(S)) and w.shape == (points * len(FS),)
+    assert np.allclose(np.asarray(Q.sum(axis=1)).ravel(), 1.0)         # a partition of unity
+    assert np.allclose(Q.T @ w, tributary_areas(S, FS), rtol=1e-12)     # lumps to the nodal areas
+    # the points integrate linear fields exactly (the 3-point rule quadratic ones too): ∫ x dA over the surface
+    c = S[FS]
+    A = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1)
+    assert np.allclose(w @ (Q @ S), (A[:, None] * c.mean(axis=1)).sum(axis=0), rtol=1e-12)
+    with pytest.raises(InputError, match="points_per_face"):
+        surface_quadrature(S, FS, 2)
+
+
+def _point_problem(rng):
+    """A slave triangulation 0.1 mm into a gently perturbed flat master, both 2 mm grids, offset in the plane."""
+    P, F = _grid(6, 6, (0.012, 0.012))
+    P[:, 2] += rng.uniform(-3e-5, 3e-5, len(P))
+    S, FS = _grid(3, 3, (0.006, 0.006), z=-1e-4, origin=(0.0031, 0.0027))
+    S += rng.uniform(-1e-4, 1e-4, S.shape)
+    return P, F, S, FS
+
+
+@pytest.mark.parametrize("points", [1, 3])
+def test_point_integrated_slave_gradient_and_hessian_match_finite_differences(points):
+    rng = np.random.default_rng(5)
+    P, F, S, FS = _point_problem(rng)
+    Q, w = surface_quadrature(S, FS, points)
+    X = np.vstack([S, P])
+    term = node_to_surface_term(X, np.arange(len(S)), w, F + len(S), EPS, slave_interpolation=Q)
+    assert term.contact.n_slave == len(S) and term.contact.n_points == len(w)
+    u0 = rng.uniform(-2e-6, 2e-6, X.size)
+    _, g, _ = _fd_check(term.evaluate, u0)
+    rep = term.report(u0)
+    assert rep.active.all()
+    # the slave nodes receive the points' forces, consistently lumped; the master the opposite
+    gs = g.reshape(-1, 3)
+    assert np.allclose(-gs[:len(S)], rep.nodal_force, rtol=0, atol=1e-9 * np.abs(gs).max())
+    assert np.allclose(rep.nodal_force.sum(axis=0), rep.force, rtol=1e-12)
+    assert np.allclose(gs[len(S):].sum(axis=0), rep.force, rtol=1e-9)
+    # multipliers are one per point
+    term.contact.multipliers = np.full(len(w), 1e6)
+    _fd_check(term.evaluate, u0)
+    with pytest.raises(InputError, match="slave_interpolation"):
+        NodeToSurfaceContact(F, np.ones(len(w) + 1), EPS, slave_interpolation=Q)
+
+
+@pytest.mark.parametrize("points", [1, 3])
+def test_point_integrated_slave_patch_test_uniform_pressure(points):
+    delta = 1e-4
+    S, FS = _grid(6, 6, (0.012, 0.012), z=-delta, origin=(0.004, 0.004))
+    P, F = _grid(7, 9, (0.02, 0.02), diagonal="\\")
+    Q, w = surface_quadrature(S, FS, points)
+    contact = NodeToSurfaceContact(F, w, EPS, slave_interpolation=Q)
+    rep = contact.report(S, P)
+    A = tributary_areas(S, FS)
+    assert rep.active.all()
+    assert np.allclose(rep.pressure, EPS * delta, rtol=1e-9)
+    assert np.allclose(rep.nodal_force, EPS * delta * A[:, None] * [0, 0, 1], rtol=1e-9,
+                       atol=1e-9 * EPS * delta * A.max())
+    assert np.allclose(rep.force, [0, 0, EPS * delta * 0.012 ** 2], rtol=1e-9, atol=1e-6)
+    assert rep.area == pytest.approx(0.012 ** 2) and rep.max_penetration == pytest.approx(delta)
+    assert np.allclose(rep.gap, -delta) and np.allclose(rep.centre_of_pressure, [0.01, 0.01, 0.0], atol=1e-12)
 
 
 # --------------------------------------------------------------------------------------- augmented Lagrangian

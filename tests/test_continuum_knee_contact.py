@@ -481,3 +481,32 @@ def test_augmented_lagrangian_removes_the_penalty_penetration_and_the_state_carr
         assert not np.any(model.multipliers)
     finally:
         model.reset_state()
+
+
+@pytest.mark.parametrize("points", [1, 3])
+def test_point_integrated_two_pass_blocks_balance_and_their_tangent_matches_finite_differences(points):
+    """Both passes at quadrature points of the slave triangles (fe_contact, "Point-integrated slave surface"):
+    the wrenches balance, the pair report's force is the wrench on the slave, the multipliers are one per point,
+    the condensed tangent matches central differences, and the exact tissue tangent at the equilibrium is
+    positive definite."""
+    lower = slab("lower", "tibia_proximal_r", 4e-3, 4, 2e-3, 2, up=True)
+    upper = slab("upper", "femur_distal_r", 6e-3, 6, 2e-3, 2, up=False)
+    parts = [DeformablePart(lower, "tibia", CARTILAGE), DeformablePart(upper, "femur", CARTILAGE)]
+    pairs = [ContactPairSpec("tf_contact", "tibia", "articular", "femur", "articular", default_penalty(),
+                             passes="both", quadrature=points)]
+    model = ContinuumContact(parts, pairs, force_tol=1e-9)
+    assert model.n_multipliers == points * (2 * 4 * 4 + 2 * 6 * 6)        # per point of both passes
+    Pf = pose([0.01, -0.02, 0.005], [1e-4, -2e-4, 3e-4])
+    P = {"femur_distal_r": Pf, "tibia_proximal_r": Pf @ pose([0.008, -0.006, 0.01], [0.37e-3, 0.21e-3, 0.25e-3])}
+    r = model.evaluate(P, jacobian=True)
+    Wt, Wf = r.wrench["tibia"], r.wrench["femur"]
+    assert Wt[3:] @ P["tibia_proximal_r"].R[:, 2] < -1.0
+    np.testing.assert_allclose(Wt[3:], -Wf[3:], atol=1e-9 * np.linalg.norm(Wt[3:]))
+    np.testing.assert_allclose(r.pairs["tf_contact"].force, Wt[3:], rtol=1e-9, atol=1e-9)
+    fd, cols = fd_columns(model, P, {"femur_distal_r": FEM, "tibia_proximal_r": TIB})
+    err = np.abs(r.jacobian[np.ix_(cols, cols)] - fd[np.ix_(cols, cols)])
+    scale = np.abs(fd[np.ix_(cols, cols)]).max(axis=0)
+    assert np.all(err.max(axis=0) <= 2e-4 * scale), (err.max(axis=0) / scale)
+    f = model.free
+    _, _, K = model._total(model._poses(P), model.u, None, 2)
+    assert np.linalg.eigvalsh(K[f][:, f].toarray()).min() > 0.0

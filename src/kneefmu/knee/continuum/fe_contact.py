@@ -22,10 +22,13 @@ Gap definitions
   may be a function of a load parameter (:meth:`RigidSphere.set_load`) or set between steps.
 * :class:`NodeToSurfaceContact`: the master surface is a triangulation whose nodes are unknowns; a face's outward
   normal is the right-hand rule ``n = (x_b − x_a) × (x_c − x_a)/|…|`` and must point toward the slave body. Each slave
-  node is projected onto the *current* master surface (exact closest point over all faces, found with a
-  ``scipy.spatial.cKDTree`` over the current face centroids: every face whose centroid lies within ``d_nn + r_max`` of
-  the slave is tested, ``d_nn`` the distance to the nearest centroid and ``r_max`` the largest centroid-to-corner
-  distance, which provably contains the closest face). With ``x_p`` the closest point and ``n`` the normal of the face
+  node is projected onto the *current* master surface (exact closest point over all faces, found with
+  ``scipy.spatial.cKDTree`` over the current face centroids ``c_f``: with ``d₀`` the distance to the face of the
+  nearest centroid, an upper bound of the distance to the surface, and ``r_f`` a face's largest centroid-to-corner
+  distance, only faces with ``|x − c_f| − r_f <= d₀`` can hold the closest point; they are found by ball queries of
+  radius ``d₀ + max r_f``, in one tree for the faces of ordinary size and one for those larger than 1.5 times the
+  median ``r_f``, and tested exactly; measured on the coarse tibiofemoral pair: 78 candidate faces per slave with a
+  single global radius, 2–4x slower). With ``x_p`` the closest point and ``n`` the normal of the face
   it was found on, the gap is the signed distance ``g = sign((x_s − x_p)·n) |x_s − x_p|``. When ``x_p`` lies inside the
   face this is exactly the normal gap ``g = (x_s − x_a)·n`` (a function of the 12 coordinates of the slave and the
   face's three nodes); when ``x_p`` lies on an edge (vertex) of the face it is the distance to that edge (vertex), a
@@ -62,6 +65,19 @@ has a kink where the closest point jumps between two distant points (a slave equ
 ridge of the master), and the Hessian jumps at every region change. The energy is discontinuous only where a
 penetrating slave leaves the master's footprint (boundary edges): keep master surfaces larger than the contact zone.
 
+Point-integrated slave surface
+------------------------------
+With a ``slave_interpolation`` ``Q`` (n_points × n_slave sparse, from :func:`surface_quadrature`) the contact points
+are not the slave nodes but quadrature points of the slave triangles, ``x_q = Σ_i Q_qi x_i`` (linear interpolation
+of each triangle's three nodes), each with its weight ``w_q`` (m², area × rule weight) in place of the tributary area
+and its own multiplier. The penalty energy is then the quadrature of ``ψ`` over the slave surface,
+``Σ_q ψ_q(g(x_q))``; its gradient and Hessian with respect to the slave nodes follow by the chain rule
+(``Qᵀ ∇``, ``Tᵀ H T`` with ``T = diag(Q ⊗ I₃, I)``; exact, since ``x_q`` is linear in the nodes). Denser points than
+nodes resolve a master vertex that pokes through the slave surface between slave nodes and spread the load of a slave
+facet over its corners (the integration of segment-to-segment contact, with the closest-point gap of this module
+instead of a mortar projection). The report lumps the points' forces to the slave nodes consistently
+(:meth:`NodeToSurfaceContact.report`).
+
 Augmented Lagrangian (Uzawa)
 ----------------------------
 The multipliers are held fixed during a Newton solve; between solves ``λ_i ← ⟨λ_i − ε g_i⟩`` (the contact pressure
@@ -91,7 +107,7 @@ energy, the gradients with respect to each node set (``(m, 3)`` arrays) and the 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
@@ -105,6 +121,7 @@ __all__ = [
     "RigidPlane", "RigidSphere", "RigidContact", "NodeToSurfaceContact", "DisplacementTerm", "ContactEvaluation",
     "ContactReport", "AugmentedLagrangianResult", "augmented_lagrangian", "tributary_areas", "penalty_law",
     "rigid_contact_term", "node_to_surface_term", "face_gap_derivatives", "casadi_face_gap_derivatives",
+    "surface_quadrature",
 ]
 
 
@@ -168,6 +185,36 @@ def tributary_areas(X, faces, n_nodes: int | None = None) -> np.ndarray:
     return np.bincount(faces.ravel(), weights=np.repeat(area / faces.shape[1], faces.shape[1]), minlength=n)
 
 
+_TRIANGLE_RULES = {
+    1: (np.array([[1.0, 1.0, 1.0]]) / 3.0, np.array([1.0])),
+    3: (np.array([[4.0, 1.0, 1.0], [1.0, 4.0, 1.0], [1.0, 1.0, 4.0]]) / 6.0, np.full(3, 1.0 / 3.0)),
+}
+
+
+def surface_quadrature(X, faces, points_per_face: int = 3) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Quadrature points of a triangulated surface for point-integrated contact: ``Q`` (n_points, nn) sparse, the
+    linear interpolation of the points from the nodes (``x_q = Σ_i Q_qi x_i``), and their weights (n_points,) m², in
+    the reference configuration ``X`` (nn, 3). Rules per triangle: 1 (centroid) or 3 (barycentric (2/3, 1/6, 1/6)
+    and permutations, degree 2), weights ``area × rule weight``. ``Qᵀ w`` equals :func:`tributary_areas`."""
+    X = _points(X, "X")
+    faces = np.asarray(faces)
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0 or faces.min() < 0 or faces.max() >= len(X):
+        raise InputError(f"faces must be an (nf, 3) array of node indices < {len(X)}, got {faces.shape}",
+                         column="faces", allowed="(nf, 3) triangles")
+    if points_per_face not in _TRIANGLE_RULES:
+        raise InputError(f"points_per_face = {points_per_face}", column="points_per_face",
+                         allowed=", ".join(map(str, _TRIANGLE_RULES)))
+    bary, rule_w = _TRIANGLE_RULES[points_per_face]
+    c = X[faces]
+    area = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1)
+    k, nf = len(rule_w), len(faces)
+    rows = np.repeat(np.arange(nf * k), 3)
+    cols = np.repeat(faces, k, axis=0).ravel()
+    vals = np.tile(bary, (nf, 1)).ravel()
+    Q = sp.csr_matrix((vals, (rows, cols)), shape=(nf * k, len(X)))
+    return Q, (area[:, None] * rule_w[None, :]).ravel()
+
+
 # ----------------------------------------------------------------------------------------------- evaluation records
 @dataclass
 class ContactEvaluation:
@@ -194,7 +241,8 @@ class ContactReport:
     nodes), ``force`` (3,) N total contact force on the slave body (Σ p_i A_i ν_i; the master / obstacle receives
     −force), ``centre_of_pressure`` (3,) m (pressure·area-weighted mean of the active contact points; NaN without
     contact), ``peak_pressure`` and ``mean_pressure`` (Σ p_i A_i / Σ A_i over the active nodes) Pa,
-    ``max_penetration`` m (max ⟨−g⟩)."""
+    ``max_penetration`` m (max ⟨−g⟩), ``nodal_force`` (m, 3) N the contact force on each slave node
+    (``p_i A_i ν_i``, or the consistent lumped force of a point-integrated contact)."""
 
     gap: np.ndarray
     pressure: np.ndarray
@@ -207,6 +255,7 @@ class ContactReport:
     peak_pressure: float
     mean_pressure: float
     max_penetration: float
+    nodal_force: np.ndarray
 
 
 def _report(g, p, active, nu, xc, areas) -> ContactReport:
@@ -219,7 +268,7 @@ def _report(g, p, active, nu, xc, areas) -> ContactReport:
         gap=g, pressure=p, active=active, normal=nu, contact_point=xc, area=area,
         force=(pa[:, None] * nu).sum(axis=0), centre_of_pressure=cop,
         peak_pressure=float(p.max()) if len(p) else 0.0, mean_pressure=load / area if area > 0.0 else 0.0,
-        max_penetration=float(pen.max()) if len(pen) else 0.0,
+        max_penetration=float(pen.max()) if len(pen) else 0.0, nodal_force=pa[:, None] * nu,
     )
 
 
@@ -477,10 +526,12 @@ class NodeToSurfaceContact(_Multipliers):
     nodes (default ``master_faces.max() + 1``). ``search_distance`` (m): slaves farther than this from the master
     surface (and farther than ``λ_i/ε``) are skipped as separated; default the mean current master edge length.
     ``backend``: ``"numpy"`` (analytic face-gap derivatives) or ``"casadi"`` (generated), identical results.
+    ``slave_interpolation`` (n_points, m) sparse: point-integrated slave (module docstring); then ``slave_areas`` are
+    the n_points point weights (m²) and the multipliers are per point.
     """
 
     def __init__(self, master_faces, slave_areas, penalty: float, *, n_master: int | None = None,
-                 search_distance: float | None = None, backend: str = "numpy"):
+                 search_distance: float | None = None, backend: str = "numpy", slave_interpolation=None):
         f = np.asarray(master_faces)
         if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or not np.issubdtype(f.dtype, np.integer):
             raise InputError(f"master_faces must be an (nf, 3) integer array, got {f.shape} {f.dtype}",
@@ -500,6 +551,23 @@ class NodeToSurfaceContact(_Multipliers):
                                                                                "m")
         self.backend = backend
         self.multipliers = np.zeros(len(self.areas))
+        self._Q: sp.csr_matrix | None = None
+        self.slave_node_areas = self.areas
+        if slave_interpolation is not None:
+            Q = sp.csr_matrix(slave_interpolation, dtype=float)
+            if Q.shape[0] != len(self.areas) or Q.nnz == 0 or not np.all(np.isfinite(Q.data)):
+                raise InputError(f"slave_interpolation has shape {Q.shape} for {len(self.areas)} slave point "
+                                 "weights", column="slave_interpolation",
+                                 allowed="finite sparse (n_points, n_slave_nodes), one row per slave_areas entry")
+            self._Q = Q
+            self.slave_node_areas = Q.T @ self.areas
+            # the rows of Q padded to a common length r (zero weights on node 0): a point's slave nodes and weights
+            r = int(np.diff(Q.indptr).max())
+            self._Qcols = np.zeros((Q.shape[0], r), np.int64)
+            self._Qvals = np.zeros((Q.shape[0], r))
+            for q in range(Q.shape[0]):
+                lo, hi = Q.indptr[q], Q.indptr[q + 1]
+                self._Qcols[q, :hi - lo], self._Qvals[q, :hi - lo] = Q.indices[lo:hi], Q.data[lo:hi]
         # topology: boundary edges (one adjacent face) and their vertices
         e = np.sort(self.faces[:, [0, 1, 0, 2, 1, 2]].reshape(-1, 2), axis=1)
         keys = e[:, 0] * self.n_master + e[:, 1]
@@ -514,29 +582,62 @@ class NodeToSurfaceContact(_Multipliers):
 
     @property
     def n_slave(self) -> int:
+        """The number of slave nodes (the rows of ``x_slave``)."""
+        return len(self.areas) if self._Q is None else self._Q.shape[1]
+
+    @property
+    def n_points(self) -> int:
+        """The number of slave contact points (one multiplier and one weight each): the slave nodes, or with a
+        ``slave_interpolation`` its quadrature points."""
         return len(self.areas)
+
+    def _slave_points(self, xs: np.ndarray) -> np.ndarray:
+        return xs if self._Q is None else np.asarray(self._Q @ xs)
 
     # ------------------------------------------------------------------------------------------------- projection
     def _project(self, xs: np.ndarray, xm: np.ndarray):
         """Closest master face of every slave within the search distance: (slave ids, face ids, region, points)."""
         corners = xm[self.faces]
         cen = corners.mean(axis=1)
-        rmax = float(np.linalg.norm(corners - cen[:, None, :], axis=2).max())
+        rf = np.linalg.norm(corners - cen[:, None, :], axis=2).max(axis=1)   # per-face centroid-to-corner radius
         tree = cKDTree(cen)
-        dnn, _ = tree.query(xs)
+        dnn, inn = tree.query(xs)
         if self.search_distance is None:
             edges = corners[:, [1, 2, 0]] - corners
             reach = float(np.linalg.norm(edges, axis=2).mean())
         else:
             reach = self.search_distance
         reach_nodes = np.maximum(reach, self.multipliers / self.penalty)  # a multiplier extends the reach
-        near = np.flatnonzero(dnn - rmax <= reach_nodes)
+        near = np.flatnonzero(dnn - rf.max() <= reach_nodes)
         if len(near) == 0:
             empty = np.zeros(0, np.int64)
             return empty, empty, empty, np.zeros((0, 3))
-        lists = tree.query_ball_point(xs[near], dnn[near] + rmax * (1.0 + 1e-9) + 1e-15)
-        lens = np.fromiter((len(li) for li in lists), np.int64, len(lists))
-        cand = np.concatenate([np.asarray(li, np.int64) for li in lists])
+        # an upper bound d0 >= d* of the distance to the surface: the distance to the nearest centroid's face. A face
+        # f can hold a point as near as d0 only if |x - c_f| - r_f <= d0: those are the candidates, found by ball
+        # queries of radius d0 + max r_f in two trees (the faces of ordinary size and the few large ones, so that
+        # the large ones do not widen every ball), then filtered face by face
+        xn = xs[near]
+        c0 = corners[inn[near]]
+        p0, _ = _closest_on_triangles(xn, c0[:, 0], c0[:, 1], c0[:, 2])
+        bound = np.linalg.norm(xn - p0, axis=1) * (1.0 + 1e-8) + 1e-15
+        large = rf > 1.5 * np.median(rf)
+        rows_l, cand_l = [], []
+        for group in (np.flatnonzero(~large), np.flatnonzero(large)):
+            if len(group) == 0:
+                continue
+            lists = cKDTree(cen[group]).query_ball_point(xn, bound + rf[group].max() * (1.0 + 1e-9))
+            lens_g = np.fromiter((len(li) for li in lists), np.int64, len(lists))
+            if lens_g.sum() == 0:
+                continue
+            cg = group[np.concatenate([np.asarray(li, np.int64) for li in lists])]
+            rg = np.repeat(np.arange(len(near)), lens_g)
+            keep = np.linalg.norm(xn[rg] - cen[cg], axis=1) - rf[cg] <= bound[rg]
+            rows_l.append(rg[keep])
+            cand_l.append(cg[keep])
+        rows, cand = np.concatenate(rows_l), np.concatenate(cand_l)
+        o = np.argsort(rows, kind="stable")
+        rows, cand = rows[o], cand[o]
+        lens = np.bincount(rows, minlength=len(near))
         sid = np.repeat(near, lens)
         c = corners[cand]
         pts, reg = _closest_on_triangles(xs[sid], c[:, 0], c[:, 1], c[:, 2])
@@ -607,7 +708,10 @@ class NodeToSurfaceContact(_Multipliers):
         return sid, face, pts, g, dg, d2g
 
     def _check(self, x_slave, x_master):
-        return _points(x_slave, "x_slave", self.n_slave), _points(x_master, "x_master", self.n_master)
+        """Checked positions: the slave contact points (:attr:`n_points`, interpolated from ``x_slave`` with a
+        ``slave_interpolation``) and the master nodes."""
+        xs = _points(x_slave, "x_slave", self.n_slave)
+        return self._slave_points(xs), _points(x_master, "x_master", self.n_master)
 
     # ------------------------------------------------------------------------------------------------ public API
     def evaluate_positions(self, x_slave, x_master, *, projected: bool = False) -> ContactEvaluation:
@@ -624,16 +728,30 @@ class NodeToSurfaceContact(_Multipliers):
         grad = np.zeros(n)
         a = np.flatnonzero(active)
         if len(a):
-            nodes = np.concatenate([sid[a, None], ms + self.faces[face[a]]], axis=1)      # (Na, 4) stacked node ids
-            dofs = (3 * nodes[:, :, None] + np.arange(3)).reshape(-1, 12)
             gl = de[a, None] * dg[a]
             hl = d2e[a, None, None] * dg[a, :, None] * dg[a, None, :] + de[a, None, None] * d2g[a]
             if projected:
                 w, V = np.linalg.eigh(0.5 * (hl + np.swapaxes(hl, 1, 2)))
                 hl = np.einsum("nij,nj,nkj->nik", V, np.maximum(w, 0.0), V)
+            if self._Q is None:
+                nodes = np.concatenate([sid[a, None], ms + self.faces[face[a]]], axis=1)  # (Na, 4) stacked node ids
+            else:
+                # the point's 3 coordinates are Σ_j v_j x_j over its slave nodes j: chain the 12-coordinate
+                # derivatives to the (3r + 9) coordinates of those nodes and the face's master nodes
+                v = self._Qvals[sid[a]]
+                r = v.shape[1]
+                T = np.zeros((len(a), 12, 3 * r + 9))
+                for j in range(r):
+                    T[:, 0:3, 3 * j:3 * j + 3] = v[:, j, None, None] * np.eye(3)
+                T[:, 3:, 3 * r:] = np.eye(9)
+                gl = np.einsum("nk,nkl->nl", gl, T)
+                hl = np.einsum("nki,nkl,nlj->nij", T, hl, T, optimize=True)
+                nodes = np.concatenate([self._Qcols[sid[a]], ms + self.faces[face[a]]], axis=1)
+            k = 3 * nodes.shape[1]
+            dofs = (3 * nodes[:, :, None] + np.arange(3)).reshape(-1, k)
             np.add.at(grad, dofs.ravel(), gl.ravel())
-            rows = np.repeat(dofs, 12, axis=1).ravel()
-            cols = np.tile(dofs, (1, 12)).ravel()
+            rows = np.repeat(dofs, k, axis=1).ravel()
+            cols = np.tile(dofs, (1, k)).ravel()
             H = sp.csr_matrix((hl.ravel(), (rows, cols)), shape=(n, n))
         else:
             H = sp.csr_matrix((n, n))
@@ -647,21 +765,44 @@ class NodeToSurfaceContact(_Multipliers):
         return float(penalty_law(g, self.multipliers[sid], self.penalty, self.areas[sid])[0].sum())
 
     def _pressures(self, xs, xm):
+        """Per slave point: gap, pressure, normal, contact point (``xs`` the points)."""
         sid, face, pts, g, dg, _ = self._gaps(xs, xm)
-        gap = np.full(self.n_slave, np.inf)
+        gap = np.full(self.n_points, np.inf)
         gap[sid] = g
         p = np.maximum(self.multipliers - self.penalty * gap, 0.0)
-        nu = np.zeros((self.n_slave, 3))
+        nu = np.zeros((self.n_points, 3))
         nu[sid] = dg[:, 0:3]
         xc = xs.copy()
         xc[sid] = pts
         return gap, p, nu, xc
 
     def report(self, x_slave, x_master) -> ContactReport:
-        """Per-node pressures, active area, total force on the slave body, centre of pressure, peak/mean pressure."""
+        """Per-node pressures, active area, total force on the slave body, centre of pressure, peak/mean pressure.
+
+        With a ``slave_interpolation`` the totals (force, area, centre of pressure, peak and mean pressure, largest
+        penetration) are those of the contact points, and the per-node arrays are lumped to the slave nodes: the
+        consistent nodal force ``F_i = Σ_q Q_qi p_q w_q ν_q`` (:attr:`ContactReport.nodal_force`), the pressure
+        ``Σ_q Q_qi p_q w_q / A_i`` with ``A_i = Σ_q Q_qi w_q`` (:attr:`slave_node_areas`), the normal along
+        ``F_i``, the gap and contact point weighted alike (the gap ``inf`` where no point of the node is within the
+        search distance)."""
         xs, xm = self._check(x_slave, x_master)
         gap, p, nu, xc = self._pressures(xs, xm)
-        return _report(gap, p, p > 0.0, nu, xc, self.areas)
+        rep = _report(gap, p, p > 0.0, nu, xc, self.areas)
+        if self._Q is None:
+            return rep
+        Q, w = self._Q, self.areas
+        QT = Q.T.tocsr()
+        f = (p * w)[:, None] * nu
+        A = np.where(self.slave_node_areas > 0.0, self.slave_node_areas, np.inf)
+        F = np.asarray(QT @ f)
+        pn = np.asarray(QT @ (p * w)) / A
+        Fn = np.linalg.norm(F, axis=1)
+        normal = np.where(Fn[:, None] > 0.0, F / np.where(Fn > 0.0, Fn, 1.0)[:, None], 0.0)
+        finite = np.isfinite(gap)
+        wf = np.asarray(QT @ (w * finite))
+        gn = np.where(wf > 0.0, np.asarray(QT @ np.where(finite, w * gap, 0.0)) / np.where(wf > 0, wf, 1.0), np.inf)
+        xn = np.asarray(QT @ (w[:, None] * xc)) / A[:, None]
+        return replace(rep, gap=gn, pressure=pn, active=pn > 0.0, normal=normal, contact_point=xn, nodal_force=F)
 
     def max_penetration(self, x_slave, x_master) -> float:
         xs, xm = self._check(x_slave, x_master)

@@ -18,8 +18,9 @@ Potential and equilibrium
 -------------------------
 Π(ξ, u) = Σ_parts W_p(u_p) + Σ_pairs Φ_c(x_slave, x_master): W_p the hyperelastic strain energies
 (:class:`~kneefmu.knee.continuum.solid.SolidBody`), Φ_c frictionless node-to-surface penalty potentials
-(:class:`~kneefmu.knee.continuum.fe_contact.NodeToSurfaceContact`, slave nodes against master triangles, penalty
-ε in Pa/m, augmented-Lagrangian multipliers λ ≥ 0 per slave node, held fixed within a solve: the tissue state;
+(:class:`~kneefmu.knee.continuum.fe_contact.NodeToSurfaceContact`, slave contact points against master triangles:
+the slave nodes or, by default (:data:`KNEE_CONTACT_QUADRATURE`), the centroids of the slave triangles; penalty
+ε in Pa/m, augmented-Lagrangian multipliers λ ≥ 0 per slave point, held fixed within a solve: the tissue state;
 :meth:`ContinuumContact.update_multipliers` makes the Uzawa step λ ← ⟨λ − ε g⟩ at the stored solution and
 :meth:`ContinuumContact.max_penetration` measures what is left, for the caller's outer loop). For given poses
 the tissue equilibrium ∂Π/∂u = 0 (free dofs) is solved by Newton
@@ -108,7 +109,7 @@ from scipy.spatial.transform import Rotation
 
 from kneefmu.errors import ConvergenceError, InputError
 from kneefmu.geometry.transforms import rotation_vector_to_matrix, skew_rows
-from kneefmu.knee.continuum.fe_contact import NodeToSurfaceContact, tributary_areas
+from kneefmu.knee.continuum.fe_contact import NodeToSurfaceContact, surface_quadrature, tributary_areas
 from kneefmu.knee.continuum.materials import CARTILAGE, MENISCUS, Composite, MaterialField, NeoHookean
 from kneefmu.knee.continuum.newton import InadmissibleStateError, LinearSolver, sparse_direct_solve, sparse_factorize
 from kneefmu.knee.continuum.solid import SolidBody
@@ -158,6 +159,11 @@ def default_penalty(E: float = CARTILAGE.E, thickness: float = 2.0e-3, factor: f
 #: Newton iterations of its cold solve, but a cold tissue solve at a 0.5 mm overlap on the small mesh stalls for
 #: minutes in the cold path (docs/continuum.md, "Penalty and augmented Lagrangian"): 3 until the contact is smooth
 KNEE_PENALTY_FACTOR = 3.0
+#: slave contact points of the knee's pairs (:attr:`ContactPairSpec.quadrature`): None = the slave nodes, 1 or 3 =
+#: quadrature points per slave triangle (fe_contact, "Point-integrated slave surface"). 1 (the centroids): at the
+#: loaded test knee the exact tissue tangent is positive definite (lowest eigenvalue 743 N/m, the strain energy's;
+#: with the nodes −520 N/m) and the cold knee solve takes 27 instead of 70 tissue iterations (docs/continuum.md)
+KNEE_CONTACT_QUADRATURE: int | None = 1
 
 
 @dataclass
@@ -220,8 +226,12 @@ class ContactPairSpec:
       meniscus pairs, and Newton crept at 2–10 N); two passes against a rigid side over-constrain it (Newton stalled
       with Levenberg–Marquardt shifts at 2.3 N).
 
+    ``quadrature``: the slave's contact points in every pass: None = its surface nodes (tributary areas), 1 or 3 =
+    that many quadrature points per slave triangle (:func:`~kneefmu.knee.continuum.fe_contact.surface_quadrature`;
+    one multiplier per point).
+
     The pair is always *reported* for the named slave (:class:`PairReport`: the forces on its surface nodes, of
-    every pass)."""
+    every pass; a point-integrated pass's point forces lumped to the nodes)."""
 
     name: str
     slave: str
@@ -230,10 +240,14 @@ class ContactPairSpec:
     master_surface: str
     penalty: float
     passes: str = "forward"
+    quadrature: int | None = None
 
     def __post_init__(self):
         if self.passes not in PASSES:
             raise InputError(f"pair {self.name}: passes {self.passes!r}", column="passes", allowed=", ".join(PASSES))
+        if self.quadrature not in (None, 1, 3):
+            raise InputError(f"pair {self.name}: quadrature {self.quadrature!r}", column="quadrature",
+                             allowed="None (slave nodes), 1 or 3 points per slave triangle")
 
 
 @dataclass
@@ -325,12 +339,16 @@ class _Pair:
                              allowed="parts of two different groups")
         st = np.asarray(slave.mesh.surfaces[spec.slave_surface], np.int64)
         self.slave_nodes = np.unique(st)
-        areas = tributary_areas(slave.mesh.nodes, st)[self.slave_nodes]
         mt = np.asarray(master.mesh.surfaces[spec.master_surface], np.int64)
         self.master_nodes = np.unique(mt)
         self.master_areas = tributary_areas(master.mesh.nodes, mt)[self.master_nodes]
+        if spec.quadrature is None:
+            areas, Q = tributary_areas(slave.mesh.nodes, st)[self.slave_nodes], None
+        else:
+            Q, areas = surface_quadrature(slave.mesh.nodes[self.slave_nodes], np.searchsorted(self.slave_nodes, st),
+                                          spec.quadrature)
         self.contact = NodeToSurfaceContact(np.searchsorted(self.master_nodes, mt), areas, spec.penalty,
-                                            n_master=len(self.master_nodes))
+                                            n_master=len(self.master_nodes), slave_interpolation=Q)
         self.X = [slave.mesh.nodes[self.slave_nodes], master.mesh.nodes[self.master_nodes]]
         d = [offsets[slave_index] + 3 * self.slave_nodes[:, None] + np.arange(3),
              offsets[master_index] + 3 * self.master_nodes[:, None] + np.arange(3)]
@@ -479,8 +497,9 @@ class ContinuumContact:
     # ------------------------------------------------------------------------------------------------------ state
     @property
     def n_multipliers(self) -> int:
-        """The number of augmented-Lagrangian multipliers: one per slave node of every pass."""
-        return int(sum(pr.contact.n_slave for pr in self.pairs))
+        """The number of augmented-Lagrangian multipliers: one per slave contact point (node or quadrature point)
+        of every pass."""
+        return int(sum(pr.contact.n_points for pr in self.pairs))
 
     @property
     def state_size(self) -> int:
@@ -495,7 +514,7 @@ class ContinuumContact:
 
     @property
     def multipliers(self) -> np.ndarray:
-        """The contact multipliers λ (Pa) of every pass's slave nodes, the passes in order (copy)."""
+        """The contact multipliers λ (Pa) of every pass's slave contact points, the passes in order (copy)."""
         return np.concatenate([pr.contact.multipliers for pr in self.pairs])
 
     def get_state(self) -> np.ndarray:
@@ -537,8 +556,8 @@ class ContinuumContact:
     def _set_multipliers(self, lam: np.ndarray) -> None:
         k = 0
         for pr in self.pairs:
-            pr.contact.multipliers = np.asarray(lam[k:k + pr.contact.n_slave], dtype=float).copy()
-            k += pr.contact.n_slave
+            pr.contact.multipliers = np.asarray(lam[k:k + pr.contact.n_points], dtype=float).copy()
+            k += pr.contact.n_points
 
     def state_bytes(self) -> bytes:
         """:meth:`get_state` as little-endian float64 bytes."""
@@ -1130,10 +1149,11 @@ class ContinuumContact:
             pr = self.pairs[fwd]
             xs, xm = self._positions(pr, P, u)
             rep = pr.contact.report(xs, xm)
-            fi = (rep.pressure * pr.contact.areas)[:, None] * rep.normal
+            fi = rep.nodal_force
             return PairReport(name, rep.force, np.cross(xs, fi).sum(axis=0), rep.area, rep.peak_pressure,
                               rep.mean_pressure, rep.centre_of_pressure, rep.pressure, pr.slave_nodes.copy(),
-                              rep.max_penetration, fi, np.asarray(pr.contact.areas, float).copy(), rep.contact_point)
+                              rep.max_penetration, fi, np.asarray(pr.contact.slave_node_areas, float).copy(),
+                              rep.contact_point)
         assert rev is not None
         back = self.pairs[rev]
         xs_b, xm_b = self._positions(back, P, u)
@@ -1146,9 +1166,9 @@ class ContinuumContact:
             pr = self.pairs[fwd]
             xs, xm = self._positions(pr, P, u)
             rep = pr.contact.report(xs, xm)
-            f = f + (rep.pressure * pr.contact.areas)[:, None] * rep.normal
+            f = f + rep.nodal_force
             penetration = max(penetration, rep.max_penetration)
-            areas = np.asarray(pr.contact.areas, float)
+            areas = np.asarray(pr.contact.slave_node_areas, float)
         p = np.linalg.norm(f, axis=1) / np.where(areas > 0.0, areas, np.inf)
         act = p > 0.0
         area = float(areas[act].sum())
@@ -1241,7 +1261,8 @@ def _passes(slave_rigid: bool, master_rigid: bool) -> str:
 def knee_continuum_contact(pairs: Sequence[str] = ("tf_contact",), *, resolution: str | Resolution = "coarse",
                            penalty: float | None = None, cartilage: MaterialField | NeoHookean = CARTILAGE,
                            meniscus: MaterialField | NeoHookean = MENISCUS, rigid_menisci: bool = True,
-                           osim=None, geometry_dir=None, **options) -> ContinuumContact:
+                           quadrature: int | None = KNEE_CONTACT_QUADRATURE, osim=None, geometry_dir=None,
+                           **options) -> ContinuumContact:
     """The knee's continuum contact for the named .osim ``pairs`` (:data:`KNEE_PAIRS`) on the shipped (or given)
     model's volume meshes at ``resolution``; only the parts those pairs need are built. ``penalty`` (Pa/m) defaults
     to :func:`default_penalty`; menisci are rigid unless ``rigid_menisci`` is false; the passes of a pair follow
@@ -1269,5 +1290,6 @@ def knee_continuum_contact(pairs: Sequence[str] = ("tf_contact",), *, resolution
                                         cartilage))
     rigid = {pt.name for pt in parts if pt.rigid}
     specs = [ContactPairSpec(p, KNEE_PAIRS[p][0], KNEE_PAIRS[p][1], KNEE_PAIRS[p][2], KNEE_PAIRS[p][3], eps,
-                             passes=_passes(KNEE_PAIRS[p][0] in rigid, KNEE_PAIRS[p][2] in rigid)) for p in pairs]
+                             passes=_passes(KNEE_PAIRS[p][0] in rigid, KNEE_PAIRS[p][2] in rigid),
+                             quadrature=quadrature) for p in pairs]
     return ContinuumContact(parts, specs, **options)

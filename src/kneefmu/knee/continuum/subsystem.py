@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 
 from kneefmu.errors import ConvergenceError, InputError
 from kneefmu.geometry.transforms import Transform
-from kneefmu.knee.continuum.knee_contact import ContinuumContact, knee_continuum_contact
+from kneefmu.knee.continuum.knee_contact import KNEE_CONTACT_QUADRATURE, ContinuumContact, knee_continuum_contact
 from kneefmu.knee.interface import KneeLoadSet, KneeOutputs, SolveOptions
 from kneefmu.knee.rigid_ef.mechanics import BODY_GROUP, CondensedContactResult, KneeMechanics
 from kneefmu.knee.rigid_ef.solver import ContactSummary
@@ -156,11 +156,13 @@ class IsotropicContinuumKnee(ElasticFoundationKnee):
     max_multiplier_updates = MAX_MULTIPLIER_UPDATES
 
     def __init__(self, model: KneeMechanics | None = None, *, resolution: str = "coarse", tol_force: float = 1e-3,
-                 tol_moment: float = 1e-4, max_iterations: int = 40):
+                 tol_moment: float = 1e-4, max_iterations: int = 40, penalty: float | None = None,
+                 quadrature: int | None = KNEE_CONTACT_QUADRATURE):
         super().__init__(model, tol_force=tol_force, tol_moment=tol_moment, max_iterations=max_iterations)
         self.resolution = resolution
         self.tissue = knee_continuum_contact(pairs=tuple(p.name for p in self.model.contact_pairs),
-                                             resolution=resolution, force_tol=TISSUE_FORCE_TOLERANCE,
+                                             resolution=resolution, penalty=penalty, quadrature=quadrature,
+                                             force_tol=TISSUE_FORCE_TOLERANCE,
                                              increment_tol=TISSUE_INCREMENT_TOLERANCE)
         self.model.condensed_contact = KneeContinuumContact(self.tissue, self.model)
 

@@ -131,7 +131,9 @@ PASSES = ("forward", "both", "reverse")
 #: condensation's own factorisation (the joint Newton step of rigid and tissue unknowns, module docstring). Off (0) by
 #: default: on the loaded knee the exact tissue tangent is indefinite (the faceted contact's geometric terms at
 #: contact pressures of several times the cartilage's shear modulus; lowest eigenvalues −1188 and −19 N/m), so its
-#: Newton correction is no correction there (residual 0.88 N → 410 N): cold knee solve 237 s with it, 144–184 s without
+#: Newton correction is no correction there (residual 0.88 N → 410 N): cold knee solve 237 s with it, 144–184 s without.
+#: With the centroid contact points (:data:`KNEE_CONTACT_QUADRATURE`, tangent positive definite) at 1 N: cold 15
+#: instead of 27 tissue iterations, but the warm solve after +1° fell back to the continuation path (> 7 min)
 LINEARIZATION_RADIUS = 0.0
 
 _log = logging.getLogger("kneefmu.knee.continuum")

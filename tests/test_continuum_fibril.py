@@ -201,7 +201,8 @@ def test_small_mesh_knee_solve_at_fe_fibril(tmp_path):
     out = knee.solve(dict(POSE), loads, options)
     print(f"\nsmall fe-fibril knee: {out.iterations} its, {out.solve_time:.1f} s; tibial load "
           f"{out.tibial['tib'][0]:.1f} N (ef {ef.tibial['tib'][0]:.1f} N)")
-    assert out.residual_force < options.force_tolerance and out.residual_moment < options.moment_tolerance
+    tol_force, tol_moment = knee.tolerances(options)                   # the continuum's: 0.1 N, 0.01 N·m
+    assert out.residual_force < tol_force and out.residual_moment < tol_moment
     assert out.tibial["tib"][0] == pytest.approx(ef.tibial["tib"][0], rel=0.2)
     write_tissue_vtu(knee.tissue, tmp_path)
     part = next(p for p in knee.tissue.parts if p.name == "tibia")

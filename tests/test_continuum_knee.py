@@ -138,10 +138,11 @@ def test_small_mesh_knee_solve_converges_and_balances_like_the_ef_knee(knee, tmp
     the ef knee's; a restart from its own state needs no iteration; the opt-in augmented-Lagrangian loop refuses a
     penetration above its tolerance when it may not update, naming it."""
     loads = KneeLoadSet(dict(FORCES), EXTERNAL)
-    options = SolveOptions(free_rotations=False)
+    options = SolveOptions(free_rotations=False, force_tolerance=1e-3, moment_tolerance=1e-4)   # the ef's
     ef = ElasticFoundationKnee().solve(dict(POSE), loads, options)
     knee.tissue.reset_state()
     out = knee.solve(dict(POSE), loads, options)
+    assert knee.tissue.force_tol == pytest.approx(1e-4)          # TISSUE_TOLERANCE_RATIO of the force tolerance
     penetration = knee.tissue.max_penetration()
     print(f"\nsmall fe knee: {out.iterations} its, {out.solve_time:.1f} s; tibial load {out.tibial['tib'][0]:.1f} N "
           f"(ef {ef.tibial['tib'][0]:.1f} N); penetration {penetration * 1e3:.4f} mm")
@@ -190,11 +191,12 @@ def test_small_mesh_knee_solve_with_free_rotations():
                           inertial_moment=np.array(c["leg_inertia"][3:]))
     knee = IsotropicContinuumKnee(resolution=SMALL)
     assert knee.free_rotation_method == "newton"
-    options = SolveOptions(free_rotations=True)
+    options = SolveOptions(free_rotations=True)        # the continuum fidelity's tolerances
     out = knee.solve(dict(c["pose"]), KneeLoadSet(dict(c["forces"]), loads), options)
+    tol_force, tol_moment = knee.tolerances(options)
     ef = ElasticFoundationKnee().solve(dict(c["pose"]), KneeLoadSet(dict(c["forces"]), loads), options)
     print(f"\nfe free rotations {np.degrees(out.rotations)} deg ({out.solve_time:.0f} s), "
           f"ef {np.degrees(ef.rotations)}")
     assert np.abs(out.unbalanced_moments[1:]).max() < 0.25
-    assert out.residual_force < options.force_tolerance and out.residual_moment < options.moment_tolerance
+    assert out.residual_force < tol_force and out.residual_moment < tol_moment
     np.testing.assert_allclose(out.rotations, ef.rotations, atol=np.radians(1.0))

@@ -4,6 +4,8 @@ the insertion interface, pressure maps encode exactly, bad options and fidelitie
 
 from __future__ import annotations
 
+import importlib
+
 import numpy as np
 import pytest
 
@@ -81,9 +83,28 @@ def test_free_rotations_balance_the_secondary_moments(knee):
     assert out.rotations != (0.0, 0.0)
 
 
+def test_equilibrium_tolerances_are_the_fidelitys_unless_the_options_set_them(knee):
+    """SolveOptions leaves the tolerances to the fidelity: ef 1e-3 N / 1e-4 N·m, the continuum fidelities 0.1 N /
+    0.01 N·m (docs/continuum.md, "Equilibrium tolerances"); a value in the options wins; a solve takes them."""
+    defaults = {"ef": (1e-3, 1e-4), "fe-isotropic": (0.1, 0.01), "fe-fibril": (0.1, 0.01)}
+    assert set(defaults) == set(FIDELITY_CLASSES)
+    for fidelity, where in FIDELITY_CLASSES.items():
+        module, name = where.split(":")
+        cls = getattr(importlib.import_module(module), name)
+        assert cls.tolerances(SolveOptions()) == defaults[fidelity]
+        assert cls.tolerances(SolveOptions(force_tolerance=0.02)) == (0.02, defaults[fidelity][1])
+        assert cls.tolerances(SolveOptions(moment_tolerance=3e-3)) == (defaults[fidelity][0], 3e-3)
+    out = knee.solve(POSE, KneeLoadSet(FORCES, EXTERNAL), SolveOptions(free_rotations=False, force_tolerance=0.5))
+    assert (knee.tol_force, knee.tol_moment) == (0.5, 1e-4) and out.residual_force < 0.5
+    knee.solve(POSE, KneeLoadSet(FORCES, EXTERNAL), SolveOptions(free_rotations=False))
+    assert (knee.tol_force, knee.tol_moment) == (1e-3, 1e-4)
+
+
 def test_options_and_state_are_checked(knee):
     with pytest.raises(InputError, match="force_tolerance"):
         SolveOptions(force_tolerance=0.0)
+    with pytest.raises(InputError, match=r"moment_tolerance = nan.*or None"):
+        SolveOptions(moment_tolerance=float("nan"))
     with pytest.raises(InputError, match="max_iterations"):
         SolveOptions(max_iterations=0)
     with pytest.raises(InputError, match="not an ef knee state"):

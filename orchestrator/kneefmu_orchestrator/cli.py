@@ -24,7 +24,7 @@ from kneefmu.vocabulary import CONTACT_LAWS, DOFS, FIDELITIES
 
 from .acceleration import METHODS, method_settings
 from .coupling_interface import INTERFACES
-from .fmu_files import DEFAULT_FMU_DIR
+from .fmu_files import DEFAULT_FMU_DIR, KNEE_FMU_NAME, MS_FMU_NAME, locate_fmus
 from .instant_result import InstantResult
 from .options import DEFAULT_ANKLE_RESERVES, DEFAULT_FALLBACKS, DEFAULT_FORCE_TOLERANCE, DEFAULT_METHOD, MasterOptions
 from .run import RunSummary
@@ -93,19 +93,9 @@ class Progress:
 # commands
 # --------------------------------------------------------------------------------------------------------------
 def cmd_run(args) -> int:
-    from .run import run_stance
-
     inputs, src = load_inputs(args.activity, args.inputs, args.body_mass)
     pct = parse_pct(args.pct)
-    settings = method_settings(args.method, args.omega, args.reuse)
-    contact_law = None if args.contact_law is None else CONTACT_LAWS.index(args.contact_law)
-    options = MasterOptions(moment_tolerance=args.tolerance, force_tolerance=args.force_tolerance,
-                            max_iterations=args.max_iterations, method=args.method, method_settings=settings,
-                            stop_on_failure=args.stop_on_failure, interface=args.interface, contact_law=contact_law,
-                            ankle_reserve=args.ankle_reserve, muscle_set=args.muscle_set,
-                            free_rotations=False if args.prescribed_rotations else None,
-                            fallbacks=parse_fallbacks(args.fallbacks), grf_point=args.grf_point,
-                            inertia=not args.quasi_static, fidelity=args.fidelity, vtk_directory=args.vtk)
+    options = run_options(args, args.fidelity, args.vtk)
     if args.out:
         out = Path(args.out)
     else:  # the default name: never replaced unasked, the next free name instead (said below)
@@ -114,12 +104,7 @@ def cmd_run(args) -> int:
         if out.name != f"{stem}_{args.method}.h5":
             print(f"{out.parent / (stem + '_' + args.method + '.h5')} exists: writing {out} "
                   "(--resume continues that file, --overwrite replaces it)", flush=True)
-    prog = Progress(len(pct), args.quiet)
-    summary = run_stance(inputs, activity=args.activity, out=out, options=options, pct=pct, input_file=src,
-                         ms_fmu=args.ms_fmu, knee_fmu=args.knee_fmu, fmu_dir=args.fmu_dir, resume=args.resume,
-                         overwrite=args.overwrite, on_progress=prog.iteration, on_instant=prog.instant,
-                         log=lambda m: print(m, flush=True))
-    print(summary_text(summary), flush=True)
+    summary = run_and_print(args, inputs, src, pct, options, out)
     if not args.no_report and summary.n_converged:
         from .report import make_report
 
@@ -127,6 +112,93 @@ def cmd_run(args) -> int:
         files, _ = make_report(out, report_dir)
         print(f"report: {len(files)} files in {report_dir}", flush=True)
     return 0 if summary.all_converged else 1
+
+
+def run_options(args, fidelity: str, vtk: str | None = None) -> MasterOptions:
+    """The :class:`MasterOptions` of the run options (:func:`add_run_options`) at knee ``fidelity``."""
+    settings = method_settings(args.method, args.omega, args.reuse)
+    contact_law = None if args.contact_law is None else CONTACT_LAWS.index(args.contact_law)
+    return MasterOptions(moment_tolerance=args.tolerance, force_tolerance=args.force_tolerance,
+                         max_iterations=args.max_iterations, method=args.method, method_settings=settings,
+                         stop_on_failure=args.stop_on_failure, interface=args.interface, contact_law=contact_law,
+                         ankle_reserve=args.ankle_reserve, muscle_set=args.muscle_set,
+                         free_rotations=False if args.prescribed_rotations else None,
+                         fallbacks=parse_fallbacks(args.fallbacks), grf_point=args.grf_point,
+                         inertia=not args.quasi_static, fidelity=fidelity, vtk_directory=vtk)
+
+
+def _log(message: str) -> None:
+    print(message, flush=True)
+
+
+def run_and_print(args, inputs, src: Path, pct: list[float], options: MasterOptions, out: Path,
+                  fmus: dict[str, Path] | None = None) -> RunSummary:
+    """One coupled run (:func:`kneefmu_orchestrator.run.run_stance`) with the progress lines and the summary printed;
+    ``fmus``: the FMU files by model identifier (default: ``--ms-fmu`` / ``--knee-fmu``, else built)."""
+    from .run import run_stance
+
+    ms_fmu, knee_fmu = (args.ms_fmu, args.knee_fmu) if fmus is None else (fmus[MS_FMU_NAME], fmus[KNEE_FMU_NAME])
+    prog = Progress(len(pct), args.quiet)
+    summary = run_stance(inputs, activity=args.activity, out=out, options=options, pct=pct, input_file=src,
+                         ms_fmu=ms_fmu, knee_fmu=knee_fmu, fmu_dir=args.fmu_dir, resume=args.resume,
+                         overwrite=args.overwrite, on_progress=prog.iteration, on_instant=prog.instant, log=_log)
+    print(summary_text(summary), flush=True)
+    return summary
+
+
+def parse_fidelities(text: str) -> list[str]:
+    """``--fidelities``: a comma list of distinct knee fidelities (:data:`kneefmu.vocabulary.FIDELITIES`)."""
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    unknown = [n for n in names if n not in FIDELITIES]
+    if not names or unknown or len(set(names)) < len(names):
+        why = f"unknown {', '.join(repr(n) for n in unknown)}" if unknown else "none or a repeated one"
+        raise InputError(f"'{text}': {why}", column="--fidelities",
+                         allowed="a comma list of distinct knee fidelities out of " + ", ".join(FIDELITIES))
+    return names
+
+
+def cmd_fidelities(args) -> int:
+    """The same stance phase at each of ``--fidelities``: one results file per fidelity (``<out>/run_<fidelity>.h5``),
+    then the report of the first and the comparison of all (:mod:`kneefmu_orchestrator.compare`) in ``--out``. The
+    options, inputs, instants, results files and FMUs are checked for every fidelity before anything runs; a fidelity
+    whose run fails (an error, or instants that did not converge) is reported and the others still run and are
+    compared."""
+    from .results import check_results_path
+    from .run_inputs import select_instants
+
+    fidelities = parse_fidelities(args.fidelities)
+    inputs, src = load_inputs(args.activity, args.inputs, args.body_mass)
+    pct = parse_pct(args.pct)
+    out_dir = Path(args.out) if args.out else Path("results") / f"{ACTIVITIES[args.activity]}_fidelities"
+    runs = {f: (run_options(args, f), out_dir / f"run_{f}.h5") for f in fidelities}
+    for options, path in runs.values():
+        options.validate()
+        check_results_path(path, resume=args.resume, overwrite=args.overwrite)
+    select_instants(inputs, pct)
+    fmus = locate_fmus(args.fmu_dir, ms_fmu=args.ms_fmu, knee_fmu=args.knee_fmu, log=_log)
+    failures: dict[str, str] = {}
+    written: list[Path] = []
+    for f, (options, path) in runs.items():
+        print(f"== knee fidelity {f}: {path}", flush=True)
+        before = path.stat().st_mtime_ns if path.exists() else None
+        try:
+            summary = run_and_print(args, inputs, src, pct, options, path, fmus)
+            if not summary.all_converged:
+                failures[f] = f"{summary.n_converged} of {summary.n_instants} instants converged"
+        except Exception as exc:  # one fidelity's failure must not lose the other fidelities' runs
+            failures[f] = f"run failed: {type(exc).__name__}: {exc}"
+            print(f"kneefmu: knee fidelity {f}: {failures[f]}", file=sys.stderr, flush=True)
+        if path.exists() and (args.resume or path.stat().st_mtime_ns != before):  # not a file from before
+            written.append(path)
+    notes = [f"knee fidelity {f}: {why}" + ("" if runs[f][1] in written else " (no results file: not compared)")
+             for f, why in failures.items()]
+    for note in notes:
+        print(f"failed: {note}", flush=True)
+    if not written:
+        print("no results file written: nothing to compare", flush=True)
+    elif not args.no_report:
+        report_and_compare(written[0], written[1:], out_dir, notes=notes)
+    return 0 if not failures else 1
 
 
 def default_results_path(stem: str, method: str, *, keep_existing: bool, folder: Path = Path("results")) -> Path:
@@ -201,8 +273,6 @@ def parse_fallbacks(text: str) -> tuple[str, ...]:
 
 
 def cmd_report(args) -> int:
-    from .report import make_report
-
     out = Path(args.out) if args.out else report_dir_of(Path(args.results))
     pressure_at = None
     if args.pressure_at:
@@ -213,31 +283,41 @@ def cmd_report(args) -> int:
                              allowed="comma list of % stance values, e.g. 25,50") from None
         if not pressure_at or any(not (0.0 <= v <= 100.0) for v in pressure_at):
             raise InputError(f"'{args.pressure_at}'", column="--pressure-at", allowed="% stance values in 0..100")
-    cfiles, ctext = compare_first(args, out, validation=False)
-    files, table = make_report(args.results, out, pressure_at=pressure_at)
-    print(table)
-    if args.compare:
-        print(ctext)
-    for f in files + cfiles:
-        print(f"wrote {f}")
+    report_and_compare(args.results, args.compare, out, pressure_at=pressure_at)
     return 0
 
 
-def compare_first(args, out: Path, validation: bool) -> tuple[list[Path], str]:
-    """``--compare OTHER.h5``: check the two runs (InputError, exit 2, before anything else is written) and write
-    the comparison (:mod:`kneefmu_orchestrator.compare`); nothing without ``--compare``."""
-    if not args.compare:
+def report_and_compare(results: str | Path, compare: Sequence[str | Path] | None, out: Path,
+                       pressure_at: Sequence[float] | None = None, notes: Sequence[str] = ()) -> None:
+    """The report of ``results`` and, unless ``compare`` is None, its comparison with the runs ``compare`` (none: the
+    run alone) in ``out``; the tables printed, then the files."""
+    from .report import make_report
+
+    cfiles, ctext = compare_first(results, compare, out, validation=False, notes=notes)
+    files, table = make_report(results, out, pressure_at=pressure_at)
+    print(table)
+    if compare is not None:
+        print(ctext)
+    for f in files + cfiles:
+        print(f"wrote {f}")
+
+
+def compare_first(results: str | Path, compare: Sequence[str | Path] | None, out: Path, validation: bool,
+                  notes: Sequence[str] = ()) -> tuple[list[Path], str]:
+    """``--compare OTHER.h5 ...``: check the runs (InputError, exit 2, before anything else is written) and write
+    the comparison (:mod:`kneefmu_orchestrator.compare`); nothing when ``compare`` is None."""
+    if compare is None:
         return [], ""
     from .compare import make_compare
 
-    return make_compare(args.results, args.compare, out, validation=validation)
+    return make_compare(results, compare, out, validation=validation, notes=notes)
 
 
 def cmd_validate(args) -> int:
     from .validation import make_validation
 
     out = Path(args.out) if args.out else report_dir_of(Path(args.results))
-    cfiles, ctext = compare_first(args, out, validation=True)
+    cfiles, ctext = compare_first(args.results, args.compare, out, validation=True)
     files, table = make_validation(args.results, out)
     print(ctext if args.compare else table)   # with --compare: both runs' tables side by side
     for f in files + cfiles:
@@ -320,6 +400,76 @@ def cmd_inputs_convert(args) -> int:
     return 0
 
 
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    """The options of a coupled run, shared by ``run`` and ``fidelities`` (:func:`run_options` reads them; each
+    command adds its own: ``--fidelity``, ``--vtk``, ``--out`` FILE.h5 resp. ``--fidelities``, ``--out`` DIR)."""
+    p.add_argument("activity", choices=list(ACTIVITIES), help="shipped activity (its input file unless --inputs)")
+    p.add_argument("--inputs", metavar="FILE.csv", help="stance input CSV (docs/inputs.md) instead of the shipped one")
+    p.add_argument("--pct", default="0:100:5", help="instants in %% stance: start:stop:step (stop included) or a "
+                   "comma list (default 0:100:5 = 21 instants)")
+    p.add_argument("--body-mass", type=float, metavar="KG", help="scale the inputs to this body mass (normalised "
+                   f"inputs: default {DEFAULT_MASS_KG} kg; SI inputs: rescaled from their own mass; the model's leg "
+                   "weights do not scale, so rescaled net moments no longer match the measured loads exactly)")
+    p.add_argument("--method", default=DEFAULT_METHOD, choices=list(METHODS),
+                   help="interface acceleration (on the interface chosen by --interface; default "
+                        f"{DEFAULT_METHOD}, see benchmarks/bench_coupled.py)")
+    p.add_argument("--interface", default="moments", choices=list(INTERFACES),
+                   help="interface the acceleration works on: the MS unit's knee moment demand (3 values, default) "
+                        "or the 13 knee-crossing muscle forces")
+    p.add_argument("--omega", type=float, default=0.5, help="relaxation factor (relaxation) or first-step factor "
+                   "(aitken, iqn-ils); default 0.5")
+    p.add_argument("--reuse", type=int, default=0, help="iqn-ils: reuse the columns of this many previous "
+                   "instants (default 0)")
+    p.add_argument("--tolerance", type=float, default=DEFAULTS.moment_tolerance, metavar="N·m",
+                   help=f"convergence: every unbalanced knee moment below this (default {DEFAULTS.moment_tolerance:g} "
+                        "N·m)")
+    p.add_argument("--force-tolerance", type=float, default=DEFAULT_FORCE_TOLERANCE, metavar="N",
+                   help="convergence: largest change of a knee-crossing muscle force between two iterations "
+                        f"(default {DEFAULT_FORCE_TOLERANCE:g} N)")
+    p.add_argument("--max-iterations", type=int, default=DEFAULTS.max_iterations, metavar="N",
+                   help="knee solves allowed per attempt at an instant before the attempt fails (default "
+                        f"{DEFAULTS.max_iterations})")
+    p.add_argument("--muscle-set", choices=list(MUSCLE_SETS), default=DEFAULTS.muscle_set,
+                   help="muscles of the MS unit: 34 (the source study's, models/ms/muscles_34.csv; no ankle "
+                        "dorsiflexor) or extended (the 34 + the smith2019 ankle and foot muscles, tibialis anterior "
+                        f"included; models/ms/muscles_extended.csv); default {DEFAULTS.muscle_set}")
+    p.add_argument("--ankle-reserve", type=float, default=None, metavar="N·m",
+                   help="capacity of the explicit ankle-dorsiflexion reserve actuator of the MS unit (the 34 muscles "
+                        "have no dorsiflexor; its moment is recorded per instant); 0 = none (default: "
+                        + ", ".join(f"{v:g} N·m with --muscle-set {k}" for k, v in DEFAULT_ANKLE_RESERVES.items())
+                        + ")")
+    p.add_argument("--prescribed-rotations", action="store_true",
+                   help="prescribe knee ab/adduction and rotation from the inputs (the source method; the muscles then "
+                        "balance all three knee moments) instead of the default: the knee unit solves them from its "
+                        "own equilibrium (flexion prescribed, the MS unit's knee_add/knee_rot equations released)")
+    p.add_argument("--fallbacks", default=",".join(DEFAULT_FALLBACKS), metavar="LIST",
+                   help="retries of an instant that fails with --method, in order, each from the instant's start: an "
+                        f"acceleration method ({', '.join(METHODS)}), free-rotations (the knee's own rotations for "
+                        "that instant) or prescribed-rotations (the inputs' rotations for that instant); a retry "
+                        "identical to the main attempt is dropped; 'none' = no retry (default "
+                        f"{','.join(DEFAULT_FALLBACKS)})")
+    p.add_argument("--grf-point", choices=["measured", "fitted"],
+                   help="where the knee unit applies the GRF: the measured centre of pressure with the measured free "
+                        "moment, or the sole point that reproduces the input's net knee moments (the source method, "
+                        "for inputs without a COP); default: measured when the inputs have a COP")
+    p.add_argument("--quasi-static", action="store_true",
+                   help="leave out the inertial loads of the leg below the knee (leg_inertial_* input columns)")
+    p.add_argument("--contact-law", choices=list(CONTACT_LAWS),
+                   help="knee contact law: osim (as the .osim says), linear, nonlinear (default: the FMU's)")
+    p.add_argument("--resume", action="store_true", help="continue an existing results file: skip instants "
+                   "already written (refused unless the file was written by the same run: activity, inputs, body "
+                   "mass, instants, options and FMUs; paths, --stop-on-failure, --quiet, --no-report may differ)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing results file (default: an existing "
+                   "--out is refused unless --resume or --overwrite is given)")
+    p.add_argument("--stop-on-failure", action="store_true", help="stop at the first failed instant (default: "
+                   "record it and continue)")
+    p.add_argument("--fmu-dir", default=str(DEFAULT_FMU_DIR), help="where the FMUs are built (rebuilt if missing or "
+                   f"older than their slave scripts; default {DEFAULT_FMU_DIR})")
+    p.add_argument("--ms-fmu", metavar="FILE.fmu", help="use this MS FMU as is (no build)")
+    p.add_argument("--knee-fmu", metavar="FILE.fmu", help="use this knee FMU as is (no build)")
+    p.add_argument("--quiet", action="store_true", help="no per-instant lines, only the summary")
+
+
 # --------------------------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="kneefmu", description="Coupled knee / musculoskeletal FMU simulation of the "
@@ -329,82 +479,33 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run the coupled knee/MS simulation over the stance phase",
                        description="Run the coupled knee / musculoskeletal iteration at each stance instant and "
                                    "write an HDF5 results file (written instant by instant; --resume continues it).")
-    r.add_argument("activity", choices=list(ACTIVITIES), help="shipped activity (its input file unless --inputs)")
-    r.add_argument("--inputs", metavar="FILE.csv", help="stance input CSV (docs/inputs.md) instead of the shipped one")
-    r.add_argument("--pct", default="0:100:5", help="instants in %% stance: start:stop:step (stop included) or a "
-                   "comma list (default 0:100:5 = 21 instants)")
-    r.add_argument("--body-mass", type=float, metavar="KG", help="scale the inputs to this body mass (normalised "
-                   f"inputs: default {DEFAULT_MASS_KG} kg; SI inputs: rescaled from their own mass; the model's leg "
-                   "weights do not scale, so rescaled net moments no longer match the measured loads exactly)")
-    r.add_argument("--method", default=DEFAULT_METHOD, choices=list(METHODS),
-                   help="interface acceleration (on the interface chosen by --interface; default "
-                        f"{DEFAULT_METHOD}, see benchmarks/bench_coupled.py)")
-    r.add_argument("--interface", default="moments", choices=list(INTERFACES),
-                   help="interface the acceleration works on: the MS unit's knee moment demand (3 values, default) "
-                        "or the 13 knee-crossing muscle forces")
-    r.add_argument("--omega", type=float, default=0.5, help="relaxation factor (relaxation) or first-step factor "
-                   "(aitken, iqn-ils); default 0.5")
-    r.add_argument("--reuse", type=int, default=0, help="iqn-ils: reuse the columns of this many previous "
-                   "instants (default 0)")
-    r.add_argument("--tolerance", type=float, default=DEFAULTS.moment_tolerance, metavar="N·m",
-                   help=f"convergence: every unbalanced knee moment below this (default {DEFAULTS.moment_tolerance:g} "
-                        "N·m)")
-    r.add_argument("--force-tolerance", type=float, default=DEFAULT_FORCE_TOLERANCE, metavar="N",
-                   help="convergence: largest change of a knee-crossing muscle force between two iterations "
-                        f"(default {DEFAULT_FORCE_TOLERANCE:g} N)")
-    r.add_argument("--max-iterations", type=int, default=DEFAULTS.max_iterations, metavar="N",
-                   help="knee solves allowed per attempt at an instant before the attempt fails (default "
-                        f"{DEFAULTS.max_iterations})")
-    r.add_argument("--muscle-set", choices=list(MUSCLE_SETS), default=DEFAULTS.muscle_set,
-                   help="muscles of the MS unit: 34 (the source study's, models/ms/muscles_34.csv; no ankle "
-                        "dorsiflexor) or extended (the 34 + the smith2019 ankle and foot muscles, tibialis anterior "
-                        f"included; models/ms/muscles_extended.csv); default {DEFAULTS.muscle_set}")
-    r.add_argument("--ankle-reserve", type=float, default=None, metavar="N·m",
-                   help="capacity of the explicit ankle-dorsiflexion reserve actuator of the MS unit (the 34 muscles "
-                        "have no dorsiflexor; its moment is recorded per instant); 0 = none (default: "
-                        + ", ".join(f"{v:g} N·m with --muscle-set {k}" for k, v in DEFAULT_ANKLE_RESERVES.items())
-                        + ")")
-    r.add_argument("--prescribed-rotations", action="store_true",
-                   help="prescribe knee ab/adduction and rotation from the inputs (the source method; the muscles then "
-                        "balance all three knee moments) instead of the default: the knee unit solves them from its "
-                        "own equilibrium (flexion prescribed, the MS unit's knee_add/knee_rot equations released)")
-    r.add_argument("--fallbacks", default=",".join(DEFAULT_FALLBACKS), metavar="LIST",
-                   help="retries of an instant that fails with --method, in order, each from the instant's start: an "
-                        f"acceleration method ({', '.join(METHODS)}), free-rotations (the knee's own rotations for "
-                        "that instant) or prescribed-rotations (the inputs' rotations for that instant); a retry "
-                        "identical to the main attempt is dropped; 'none' = no retry (default "
-                        f"{','.join(DEFAULT_FALLBACKS)})")
-    r.add_argument("--grf-point", choices=["measured", "fitted"],
-                   help="where the knee unit applies the GRF: the measured centre of pressure with the measured free "
-                        "moment, or the sole point that reproduces the input's net knee moments (the source method, "
-                        "for inputs without a COP); default: measured when the inputs have a COP")
-    r.add_argument("--quasi-static", action="store_true",
-                   help="leave out the inertial loads of the leg below the knee (leg_inertial_* input columns)")
+    add_run_options(r)
     r.add_argument("--fidelity", choices=list(FIDELITIES), default=FIDELITIES[0],
                    help="knee fidelity: ef (rigid bodies, elastic-foundation contact; default), fe-isotropic "
                         "(deformable cartilage, neo-Hookean finite elements), fe-fibril (fibril-reinforced, "
                         "depth-dependent cartilage; docs/continuum.md)")
     r.add_argument("--vtk", metavar="DIR", help="continuum fidelities: write the deformed cartilage of every instant "
                    "as VTK files into DIR (knee_t<time>_<part>.vtu: displacement, stresses, strains, zones; ParaView)")
-    r.add_argument("--contact-law", choices=list(CONTACT_LAWS),
-                   help="knee contact law: osim (as the .osim says), linear, nonlinear (default: the FMU's)")
     r.add_argument("--out", metavar="FILE.h5", help="results file (default results/<activity>_<method>.h5); never "
                    "replaced unasked: see --resume, --overwrite")
-    r.add_argument("--resume", action="store_true", help="continue an existing results file: skip instants "
-                   "already written (refused unless the file was written by the same run: activity, inputs, body "
-                   "mass, instants, options and FMUs; paths, --stop-on-failure, --quiet, --no-report may differ)")
-    r.add_argument("--overwrite", action="store_true", help="replace an existing results file (default: an existing "
-                   "--out is refused unless --resume or --overwrite is given)")
     r.add_argument("--no-report", action="store_true", help="do not write the figures and summary table "
                    "(default: written to <out>_report/ after the run, as `kneefmu report` does)")
-    r.add_argument("--stop-on-failure", action="store_true", help="stop at the first failed instant (default: "
-                   "record it and continue)")
-    r.add_argument("--fmu-dir", default=str(DEFAULT_FMU_DIR), help="where the FMUs are built (rebuilt if missing or "
-                   f"older than their slave scripts; default {DEFAULT_FMU_DIR})")
-    r.add_argument("--ms-fmu", metavar="FILE.fmu", help="use this MS FMU as is (no build)")
-    r.add_argument("--knee-fmu", metavar="FILE.fmu", help="use this knee FMU as is (no build)")
-    r.add_argument("--quiet", action="store_true", help="no per-instant lines, only the summary")
     r.set_defaults(func=cmd_run)
+
+    fid = sub.add_parser("fidelities", help="the same stance phase at several knee fidelities, side by side",
+                         description="Run the same activity, inputs, instants and options at each knee fidelity of "
+                                     "--fidelities (one results file each, DIR/run_<fidelity>.h5), then write the "
+                                     "report of the first and the comparison of all (compare_*.png, compare.csv) "
+                                     "into DIR. A fidelity whose run fails does not stop the others.")
+    add_run_options(fid)
+    fid.add_argument("--fidelities", default=",".join(FIDELITIES), metavar="LIST",
+                     help="comma list of knee fidelities, run in this order, the first is run A of the comparison "
+                          f"(allowed: {', '.join(FIDELITIES)}; default {','.join(FIDELITIES)})")
+    fid.add_argument("--out", metavar="DIR", help="folder of the results files run_<fidelity>.h5 and the comparison "
+                     "(default results/<activity>_fidelities/); an existing results file is never replaced unasked: "
+                     "see --resume, --overwrite")
+    fid.add_argument("--no-report", action="store_true", help="do not write the report and the comparison")
+    fid.set_defaults(func=cmd_fidelities)
 
     rep = sub.add_parser("report", help="figures (PNG) and a peak/timing table from a results file")
     rep.add_argument("results", help="results .h5 file")
@@ -412,8 +513,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--pressure-at", metavar="PCT,...", help="%% stance of the pressure-map figures, e.g. 25,50 "
                      "(nearest converged instant with maps; default: peak TF and peak PF force instants + 25/50/75 "
                      "%% when present)")
-    rep.add_argument("--compare", metavar="OTHER.h5", help="a second run of the same activity and inputs (e.g. "
-                     "--prescribed-rotations vs the default): compare_*.png and compare.csv, both runs side by side")
+    rep.add_argument("--compare", metavar="OTHER.h5", nargs="+", help="one to five other runs of the same activity "
+                     "and inputs (e.g. --prescribed-rotations vs the default, or other knee fidelities): compare_*.png "
+                     "and compare.csv, all runs side by side (this file is run A, the others B, C, ... in order)")
     rep.set_defaults(func=cmd_report)
 
     val = sub.add_parser("validate", help="compare a run with in-vivo knee loads and COMAK (table + figures)",
@@ -422,8 +524,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      "table, writes validation.csv and validation_*.png.")
     val.add_argument("results", help="results .h5 file")
     val.add_argument("--out", metavar="DIR", help="output folder (default <results>_report/)")
-    val.add_argument("--compare", metavar="OTHER.h5", help="a second run of the same activity and inputs: both "
-                     "runs' validation tables side by side (validation_compare.csv), compare_*.png, compare.csv")
+    val.add_argument("--compare", metavar="OTHER.h5", nargs="+", help="one to five other runs of the same activity "
+                     "and inputs: all runs' validation tables side by side (validation_compare.csv), compare_*.png, "
+                     "compare.csv")
     val.set_defaults(func=cmd_validate)
 
     ex = sub.add_parser("export", help="time series of every output as CSV or OpenSim .sto; --vtk: pressure maps "

@@ -42,7 +42,8 @@ OPTION_NAMES = {"moment_tolerance": "--tolerance", "force_tolerance": "--force-t
                 "vtk_directory": "--vtk"}
 #: allowed real settings: (lowest, lowest included, highest (included), unit); the knee and MS FMU parameters as the
 #: shipped FMUs declare them (fmus/kneefmu_fmus/slaves: ankle_dorsiflexion_reserve, sigma_max, moment_tolerance of
-#: the MS FMU; force_tolerance, moment_tolerance of the knee FMU). None = the FMU's default, except in REQUIRED.
+#: the MS FMU; force_tolerance, moment_tolerance of the knee FMU, whose 0 means "the fidelity's own", which None
+#: leaves here). None = the FMU's default, except in REQUIRED.
 REAL_RANGES: dict[str, tuple[float, bool, float, str]] = {
     "moment_tolerance": (0.0, False, np.inf, "N·m"),
     "force_tolerance": (0.0, False, np.inf, "N"),

@@ -19,10 +19,11 @@ in docs/conventions.md):
   .osim says, 1 linear, 2 nonlinear), ``fidelity`` ("ef", "fe-isotropic" or "fe-fibril", docs/continuum.md),
   ``warm_start_from_latest`` (Newton starts from the latest converged solution of the instance, also after a state
   restore: iterating at one communication point then costs a warm solve per iteration),
-  ``force_tolerance`` (N), ``moment_tolerance`` (N.m), ``max_iterations``, ``solve_iteration_budget`` (Newton
-  iterations of one doStep's solve in all; past it Discard with the residual), ``pressure_maps`` (Boolean: fill the
-  ``pressure_<compartment>`` String outputs), ``vtk_directory`` (String: the continuum fidelities write the deformed
-  cartilage of each converged doStep there as .vtu; a failed write is a logged warning, the step stands);
+  ``force_tolerance`` (N), ``moment_tolerance`` (N.m; 0, the default: the fidelity's own), ``max_iterations``,
+  ``solve_iteration_budget`` (Newton iterations of one doStep's solve in all; past it Discard with the residual),
+  ``pressure_maps`` (Boolean: fill the ``pressure_<compartment>`` String outputs), ``vtk_directory`` (String: the
+  continuum fidelities write the deformed cartilage of each converged doStep there as .vtu; a failed write is a
+  logged warning, the step stands);
 * outputs ``U_knee_*`` (unbalanced moments, N.m), ``M_mus_knee_*`` (moment of the applied muscle forces, N.m),
   ``ins_<muscle>_<point>_<x|y|z>`` (deformed insertions, m, femur_r frame; same names as the MS FMU's inputs),
   ``q_knee_t*_r``, ``q_pf_*``, ``q_meniscus_*`` (secondary kinematics), contact per compartment ``<c>_F``, ``_Fx``,
@@ -145,10 +146,12 @@ class KneeModel(KneefmuSlave):
                                     "'fe-isotropic' = the same bodies with neo-Hookean finite-element cartilage, "
                                     "'fe-fibril' = with fibril-reinforced depth-dependent finite-element cartilage "
                                     f"(available: {', '.join(FIDELITIES)})")
-        self.add_real("force_tolerance", causality="parameter", unit="N", start=1e-3, min=1e-9, max=10.0,
-                      description="Converged when the force residual on every free body is below this")
-        self.add_real("moment_tolerance", causality="parameter", unit="N.m", start=1e-4, min=1e-10, max=1.0,
-                      description="Converged when the moment residual on every free body is below this")
+        self.add_real("force_tolerance", causality="parameter", unit="N", start=0.0, min=0.0, max=10.0,
+                      description="Converged when the force residual on every free body is below this; 0: the "
+                                  "fidelity's own (1e-3 N at ef, 0.1 N at the continuum fidelities)")
+        self.add_real("moment_tolerance", causality="parameter", unit="N.m", start=0.0, min=0.0, max=1.0,
+                      description="Converged when the moment residual on every free body is below this; 0: the "
+                                  "fidelity's own (1e-4 N.m at ef, 0.01 N.m at the continuum fidelities)")
         self.add_integer("max_iterations", causality="parameter", start=40, min=1, max=1000,
                          description="Newton iterations per load step")
         self.add_integer("solve_iteration_budget", causality="parameter", start=DEFAULT_ITERATION_BUDGET, min=1,
@@ -258,7 +261,8 @@ class KneeModel(KneefmuSlave):
                                  inertial_force=np.array(self.f_inertia), inertial_moment=np.array(self.m_inertia),
                                  knee_moments=np.array(self.m_id), grf_point=GRF_POINT_MODES[self.grf_point])
         options = SolveOptions(free_rotations=bool(self.free_secondary_rotations),
-                               force_tolerance=self.force_tolerance, moment_tolerance=self.moment_tolerance,
+                               force_tolerance=self.force_tolerance or None,
+                               moment_tolerance=self.moment_tolerance or None,
                                max_iterations=self.max_iterations, start=self.warm,
                                from_latest=bool(self.warm_start_from_latest),
                                iteration_budget=int(self.solve_iteration_budget))

@@ -84,8 +84,9 @@ class SolveOptions:
     fallback and free-rotation knee solve), then a ConvergenceError with the residual."""
 
     free_rotations: bool = True
-    force_tolerance: float = 1e-3  # N, every free body
-    moment_tolerance: float = 1e-4  # N·m, every free body
+    #: N and N·m, every free body; None: the fidelity's own (:attr:`KneeSubsystem.default_tolerances`)
+    force_tolerance: float | None = None
+    moment_tolerance: float | None = None
     max_iterations: int = 40  # Newton iterations per load step
     start: bytes | None = None
     from_latest: bool = False
@@ -94,8 +95,8 @@ class SolveOptions:
     def __post_init__(self):
         for name, v, lo, hi in (("force_tolerance", self.force_tolerance, 1e-9, 10.0),
                                 ("moment_tolerance", self.moment_tolerance, 1e-10, 1.0)):
-            if not (np.isfinite(v) and lo <= v <= hi):
-                raise InputError(f"{name} = {v}", column=name, allowed=f"[{lo:g}, {hi:g}]")
+            if v is not None and not (np.isfinite(v) and lo <= v <= hi):
+                raise InputError(f"{name} = {v}", column=name, allowed=f"[{lo:g}, {hi:g}] or None (the fidelity's)")
         if not (1 <= int(self.max_iterations) <= 1000):
             raise InputError(f"max_iterations = {self.max_iterations}", column="max_iterations", allowed="[1, 1000]")
         if not (isinstance(self.iteration_budget, (int, np.integer)) and self.iteration_budget >= 1):
@@ -151,6 +152,16 @@ class KneeSubsystem(ABC):
 
     fidelity: ClassVar[str]
     description: KneeDescription
+    #: (force N, moment N·m): the equilibrium tolerances of every free body when :class:`SolveOptions` leaves them
+    #: None (docs/continuum.md, "Equilibrium tolerances")
+    default_tolerances: ClassVar[tuple[float, float]] = (1e-3, 1e-4)
+
+    @classmethod
+    def tolerances(cls, options: SolveOptions) -> tuple[float, float]:
+        """The (force N, moment N·m) tolerances of a solve: the options', else :attr:`default_tolerances`."""
+        f, m = cls.default_tolerances
+        return (f if options.force_tolerance is None else float(options.force_tolerance),
+                m if options.moment_tolerance is None else float(options.moment_tolerance))
 
     @abstractmethod
     def configure(self, *, contact_law: str = "osim") -> None:

@@ -62,10 +62,15 @@ __all__ = ["IsotropicContinuumKnee", "FibrilContinuumKnee", "KneeContinuumContac
 _log = logging.getLogger("kneefmu.knee.continuum")
 
 _STATE_TAG = "kneefmu-fe-knee-state-1"
-#: tissue equilibrium of every contact evaluation: 2-norm of the free nodal residual (N) and last increment (m). The
-#: free nodes' imbalance reaches the bones about one to one, so it changes the condensed contact wrench by about
-#: this much: ten times below the rigid-body force tolerance (SolveOptions.force_tolerance, 1e-3 N)
-TISSUE_FORCE_TOLERANCE = 1e-4
+#: the continuum fidelities' equilibrium tolerances of every free body (force N, moment N·m) when the solve's options
+#: leave them None: above the residual floor of the contact discretisation (docs/continuum.md, "Equilibrium
+#: tolerances": a contact point whose closest master point reaches the cartilage's edge drops its force, up to
+#: ~0.04 N each on the coarse knee, and the rigid-body Newton cannot resolve an equilibrium finer than such jumps)
+CONTINUUM_TOLERANCES = (0.1, 0.01)
+#: tissue equilibrium of every contact evaluation: 2-norm of the free nodal residual (N), as a fraction of the
+#: rigid-body force tolerance, and the last increment (m). The free nodes' imbalance reaches the bones about one to
+#: one, so it changes the condensed contact wrench by about this much: ten times below the rigid-body tolerance
+TISSUE_TOLERANCE_RATIO = 0.1
 TISSUE_INCREMENT_TOLERANCE = 1e-7
 #: augmented Lagrangian (opt-in): with a tolerance (m), a knee solve is converged only when no slave node of any pair
 #: penetrates its master by more than it; Uzawa updates of the multipliers, each followed by a warm knee solve, at most
@@ -158,6 +163,7 @@ class IsotropicContinuumKnee(ElasticFoundationKnee):
     """The ``fe-isotropic`` knee (module docstring). ``resolution``: the volume meshes' ("coarse" or "refined")."""
 
     fidelity = "fe-isotropic"
+    default_tolerances = CONTINUUM_TOLERANCES
     #: the continuum contact's outer Newton from a nearby solution takes 6–12 steps (loaded test case: 12 from the
     #: ef solution, 6 after +1 deg flexion); the ef limit of 8 sent such solves into a continuation of many more
     #: (each contact evaluation is a tissue solve): seen in the first stance-phase run
@@ -169,15 +175,16 @@ class IsotropicContinuumKnee(ElasticFoundationKnee):
     penetration_tolerance: float | None = PENETRATION_TOLERANCE
     max_multiplier_updates = MAX_MULTIPLIER_UPDATES
 
-    def __init__(self, model: KneeMechanics | None = None, *, resolution: str = "coarse", tol_force: float = 1e-3,
-                 tol_moment: float = 1e-4, max_iterations: int = 40, penalty: float | None = None,
+    def __init__(self, model: KneeMechanics | None = None, *, resolution: str = "coarse",
+                 tol_force: float | None = None, tol_moment: float | None = None, max_iterations: int = 40,
+                 penalty: float | None = None,
                  quadrature: int | None = KNEE_CONTACT_QUADRATURE):
         super().__init__(model, tol_force=tol_force, tol_moment=tol_moment, max_iterations=max_iterations)
         self.resolution = resolution
         self.tissue = knee_continuum_contact(pairs=tuple(p.name for p in self.model.contact_pairs),
                                              resolution=resolution, penalty=penalty, quadrature=quadrature,
                                              cartilage=self.cartilage_material(),
-                                             force_tol=TISSUE_FORCE_TOLERANCE,
+                                             force_tol=TISSUE_TOLERANCE_RATIO * self.tol_force,
                                              increment_tol=TISSUE_INCREMENT_TOLERANCE)
         self.model.condensed_contact = KneeContinuumContact(self.tissue, self.model)
 
@@ -186,6 +193,12 @@ class IsotropicContinuumKnee(ElasticFoundationKnee):
         """The cartilage of this fidelity (:func:`knee_continuum_contact`'s ``cartilage``): the shipped model's
         isotropic, depth-independent tissue."""
         return CARTILAGE
+
+    def set_tolerances(self, options: SolveOptions) -> None:
+        """:meth:`ElasticFoundationKnee.set_tolerances`, and the tissue's at :data:`TISSUE_TOLERANCE_RATIO` of the
+        force tolerance."""
+        super().set_tolerances(options)
+        self.tissue.force_tol = TISSUE_TOLERANCE_RATIO * self.tol_force
 
     def configure(self, *, contact_law: str = "osim") -> None:
         if contact_law != "osim":
@@ -250,11 +263,14 @@ class IsotropicContinuumKnee(ElasticFoundationKnee):
             residual=penetration, details={"penetration": penetration, "updates": self.max_multiplier_updates})
 
     def _ef_predictor(self, pose: Mapping[str, float], loads: KneeLoadSet, options: SolveOptions) -> KneeOutputs:
-        """The same solve with the elastic-foundation contact (the ``ef`` knee on this knee's mechanics)."""
+        """The same solve with the elastic-foundation contact (the ``ef`` knee on this knee's mechanics, at the
+        ``ef`` tolerances unless the options set them: a close start is cheap there)."""
         contact = self.model.condensed_contact
         self.model.condensed_contact = None
+        f, m = ElasticFoundationKnee.tolerances(options)
         try:
-            return ElasticFoundationKnee.solve(self, pose, loads, replace(options, start=None, from_latest=False))
+            return ElasticFoundationKnee.solve(self, pose, loads, replace(options, start=None, from_latest=False,
+                                                                          force_tolerance=f, moment_tolerance=m))
         finally:
             self.model.condensed_contact = contact
 

@@ -91,9 +91,9 @@ class EFKneeResult:
 
 
 class ElasticFoundationKnee(KneeSubsystem):
-    """The rigid-body elastic-foundation knee. ``tol_force`` (N), ``tol_moment`` (N·m) and ``max_iterations`` are
-    the settings of :meth:`solve_prescribed` / :meth:`solve_free_rotations`; :meth:`solve` takes them from its
-    options."""
+    """The rigid-body elastic-foundation knee. ``tol_force`` (N), ``tol_moment`` (N·m; None: the fidelity's
+    :attr:`default_tolerances`) and ``max_iterations`` are the settings of :meth:`solve_prescribed` /
+    :meth:`solve_free_rotations`; :meth:`solve` takes them from its options."""
 
     fidelity = "ef"
     #: Newton steps of a direct warm solve before the continuation from the previous solution (solve_knee)
@@ -107,12 +107,14 @@ class ElasticFoundationKnee(KneeSubsystem):
     #: solve_free_rotations between calls; not set until the first call
     _free_jacobian: tuple[np.ndarray | None, dict[str, float] | None]
 
-    def __init__(self, model: KneeMechanics | None = None, *, contact_law: str = "osim", tol_force: float = 1e-3,
-                 tol_moment: float = 1e-4, max_iterations: int = 40):
+    def __init__(self, model: KneeMechanics | None = None, *, contact_law: str = "osim",
+                 tol_force: float | None = None, tol_moment: float | None = None, max_iterations: int = 40):
         self.model = model if model is not None else KneeMechanics()
         self._osim_specs = [pair.spec for pair in self.model.contact_pairs]
         self.configure(contact_law=contact_law)
-        self.tol_force, self.tol_moment, self.max_iterations = tol_force, tol_moment, int(max_iterations)
+        self.max_iterations = int(max_iterations)
+        self.tol_force, self.tol_moment = self.tolerances(SolveOptions(force_tolerance=tol_force,
+                                                                        moment_tolerance=tol_moment))
         self.muscles = list(self.model.muscle_paths)  # osim names of the knee-crossing muscles
         self.description = self._describe()
         self._latest: KneeSolution | None = None  # latest converged solution: a solver hint, not state
@@ -141,11 +143,15 @@ class ElasticFoundationKnee(KneeSubsystem):
             ligament_bundles=tuple(km.ligament_names),
             pressure_maps={k: maps[k] for k in sorted(maps, key=list(COMPARTMENTS).index) if k in COMPARTMENTS})
 
+    def set_tolerances(self, options: SolveOptions) -> None:
+        """Take the solve's equilibrium tolerances (:meth:`tolerances`) as :attr:`tol_force`, :attr:`tol_moment`."""
+        self.tol_force, self.tol_moment = self.tolerances(options)
+
     # ------------------------------------------------------------------------------------ the knee interface
     def solve(self, pose: Mapping[str, float], loads: KneeLoadSet, options: SolveOptions) -> KneeOutputs:
         """:class:`kneefmu.knee.interface.KneeSubsystem` solve: warm start from ``options.start`` (or the latest
         solution with ``from_latest``), prescribed or free secondary rotations."""
-        self.tol_force, self.tol_moment = options.force_tolerance, options.moment_tolerance
+        self.set_tolerances(options)
         self.max_iterations = int(options.max_iterations)
         pose = dict(pose)
         start = decode_state(options.start) if options.start is not None else None

@@ -142,7 +142,6 @@ def test_small_mesh_knee_solve_converges_and_balances_like_the_ef_knee(knee, tmp
     ef = ElasticFoundationKnee().solve(dict(POSE), loads, options)
     knee.tissue.reset_state()
     out = knee.solve(dict(POSE), loads, options)
-    assert knee.tissue.force_tol == pytest.approx(1e-4)          # TISSUE_TOLERANCE_RATIO of the force tolerance
     penetration = knee.tissue.max_penetration()
     print(f"\nsmall fe knee: {out.iterations} its, {out.solve_time:.1f} s; tibial load {out.tibial['tib'][0]:.1f} N "
           f"(ef {ef.tibial['tib'][0]:.1f} N); penetration {penetration * 1e3:.4f} mm")

@@ -67,10 +67,11 @@ _STATE_TAG = "kneefmu-fe-knee-state-1"
 #: tolerances": a contact point whose closest master point reaches the cartilage's edge drops its force, up to
 #: ~0.04 N each on the coarse knee, and the rigid-body Newton cannot resolve an equilibrium finer than such jumps)
 CONTINUUM_TOLERANCES = (0.1, 0.01)
-#: tissue equilibrium of every contact evaluation: 2-norm of the free nodal residual (N), as a fraction of the
-#: rigid-body force tolerance, and the last increment (m). The free nodes' imbalance reaches the bones about one to
-#: one, so it changes the condensed contact wrench by about this much: ten times below the rigid-body tolerance
-TISSUE_TOLERANCE_RATIO = 0.1
+#: tissue equilibrium of every contact evaluation: 2-norm of the free nodal residual (N) and last increment (m). Not
+#: loosened with the continuum's rigid-body tolerance: the condensed wrench's error can be many times the tissue's
+#: residual (seen on the stair-ascent instant: a tissue solved to 0.31 N left the tibia's force 6 N off), so the
+#: tissue stays three orders below the rigid-body force tolerance
+TISSUE_FORCE_TOLERANCE = 1e-4
 TISSUE_INCREMENT_TOLERANCE = 1e-7
 #: augmented Lagrangian (opt-in): with a tolerance (m), a knee solve is converged only when no slave node of any pair
 #: penetrates its master by more than it; Uzawa updates of the multipliers, each followed by a warm knee solve, at most
@@ -184,7 +185,7 @@ class IsotropicContinuumKnee(ElasticFoundationKnee):
         self.tissue = knee_continuum_contact(pairs=tuple(p.name for p in self.model.contact_pairs),
                                              resolution=resolution, penalty=penalty, quadrature=quadrature,
                                              cartilage=self.cartilage_material(),
-                                             force_tol=TISSUE_TOLERANCE_RATIO * self.tol_force,
+                                             force_tol=TISSUE_FORCE_TOLERANCE,
                                              increment_tol=TISSUE_INCREMENT_TOLERANCE)
         self.model.condensed_contact = KneeContinuumContact(self.tissue, self.model)
 
@@ -193,12 +194,6 @@ class IsotropicContinuumKnee(ElasticFoundationKnee):
         """The cartilage of this fidelity (:func:`knee_continuum_contact`'s ``cartilage``): the shipped model's
         isotropic, depth-independent tissue."""
         return CARTILAGE
-
-    def set_tolerances(self, options: SolveOptions) -> None:
-        """:meth:`ElasticFoundationKnee.set_tolerances`, and the tissue's at :data:`TISSUE_TOLERANCE_RATIO` of the
-        force tolerance."""
-        super().set_tolerances(options)
-        self.tissue.force_tol = TISSUE_TOLERANCE_RATIO * self.tol_force
 
     def configure(self, *, contact_law: str = "osim") -> None:
         if contact_law != "osim":

@@ -143,15 +143,11 @@ class ElasticFoundationKnee(KneeSubsystem):
             ligament_bundles=tuple(km.ligament_names),
             pressure_maps={k: maps[k] for k in sorted(maps, key=list(COMPARTMENTS).index) if k in COMPARTMENTS})
 
-    def set_tolerances(self, options: SolveOptions) -> None:
-        """Take the solve's equilibrium tolerances (:meth:`tolerances`) as :attr:`tol_force`, :attr:`tol_moment`."""
-        self.tol_force, self.tol_moment = self.tolerances(options)
-
     # ------------------------------------------------------------------------------------ the knee interface
     def solve(self, pose: Mapping[str, float], loads: KneeLoadSet, options: SolveOptions) -> KneeOutputs:
         """:class:`kneefmu.knee.interface.KneeSubsystem` solve: warm start from ``options.start`` (or the latest
         solution with ``from_latest``), prescribed or free secondary rotations."""
-        self.set_tolerances(options)
+        self.tol_force, self.tol_moment = self.tolerances(options)
         self.max_iterations = int(options.max_iterations)
         pose = dict(pose)
         start = decode_state(options.start) if options.start is not None else None

@@ -69,8 +69,9 @@ _STATE_TAG = "kneefmu-fe-knee-state-1"
 CONTINUUM_TOLERANCES = (0.1, 0.01)
 #: tissue equilibrium of every contact evaluation: 2-norm of the free nodal residual (N) and last increment (m). Not
 #: loosened with the continuum's rigid-body tolerance: the condensed wrench's error can be many times the tissue's
-#: residual (seen on the stair-ascent instant: a tissue solved to 0.31 N left the tibia's force 6 N off), so the
-#: tissue stays three orders below the rigid-body force tolerance
+#: residual (seen at the stair-ascent instant: one rigid pose, the tissue solved to 0.52 N and to 1e-4 N, the tibia's
+#: force several N apart; docs/continuum.md, "fe-isotropic at the same instant"), so the tissue stays three orders
+#: below the rigid-body force tolerance
 TISSUE_FORCE_TOLERANCE = 1e-4
 TISSUE_INCREMENT_TOLERANCE = 1e-7
 #: augmented Lagrangian (opt-in): with a tolerance (m), a knee solve is converged only when no slave node of any pair

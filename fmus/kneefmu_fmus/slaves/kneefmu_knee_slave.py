@@ -148,10 +148,10 @@ class KneeModel(KneefmuSlave):
                                     f"(available: {', '.join(FIDELITIES)})")
         self.add_real("force_tolerance", causality="parameter", unit="N", start=0.0, min=0.0, max=10.0,
                       description="Converged when the force residual on every free body is below this; 0: the "
-                                  "fidelity's own (1e-3 N at ef, 0.1 N at the continuum fidelities)")
+                                  "fidelity's own (KneeSubsystem.default_tolerances, docs/continuum.md)")
         self.add_real("moment_tolerance", causality="parameter", unit="N.m", start=0.0, min=0.0, max=1.0,
                       description="Converged when the moment residual on every free body is below this; 0: the "
-                                  "fidelity's own (1e-4 N.m at ef, 0.01 N.m at the continuum fidelities)")
+                                  "fidelity's own (KneeSubsystem.default_tolerances, docs/continuum.md)")
         self.add_integer("max_iterations", causality="parameter", start=40, min=1, max=1000,
                          description="Newton iterations per load step")
         self.add_integer("solve_iteration_budget", causality="parameter", start=DEFAULT_ITERATION_BUDGET, min=1,
